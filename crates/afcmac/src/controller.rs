@@ -1,0 +1,434 @@
+//! The AFCMAC controller (section 3): `u = h^T A w_hat + u_r`, with the adaptive laws of
+//! Theorem 1 (switching compensation) or Theorem 2 (smooth compensation with
+//! sigma-modification), run in discrete time at the sample period.
+//!
+//! # Discrete-time adaptive laws
+//! Within a sample the controller holds its inputs (zero-order hold), so each adaptive law is a
+//! linear ODE with constant forcing, `x' = -sigma x + r`. It is advanced by its exact solution
+//! over one period `T` (an exponential integrator):
+//! `x_{k+1} = exp(-sigma T) x_k + (1 - exp(-sigma T)) / sigma * r_k`,
+//! which is forward Euler `x_{k+1} = x_k + T r_k` when `sigma = 0` (Theorem 1). The command at
+//! sample `k` uses the estimates of sample `k`; the update to `k + 1` follows.
+//!
+//! # The second FCMAC input
+//! `s2 = d/dt (d^T ey)` needs `e^(n)`, which involves the unknown `f`. [`S2Estimate`] selects how
+//! it is estimated; the default keeps the known terms exact and takes a backward difference of
+//! `e^(n-1)` for the last one. After a reset (start, gap, bad sample) the first sample uses the
+//! known terms only and sets [`flags::S2_UNINITIALISED`].
+//!
+//! # Bad input
+//! A non-finite measurement or reference, or slices too short for the order, give `u = 0`,
+//! a flag, no adaptation, and a reset of the `s2` estimator. An internal overflow restores the
+//! configured initial weights and `D_hat` and sets [`flags::STATE_RESET`]. [`Afcmac::step`]
+//! never panics, allocates, reads a clock or does I/O.
+
+use crate::MAX_ORDER;
+use crate::design::{Design, DesignError};
+use crate::fcmac::{self, Membership, WEIGHTS, dot};
+
+/// Bits of [`StepOutput::flags`].
+pub mod flags {
+    /// A measurement or reference value was NaN or infinite: `u = 0`, no adaptation.
+    pub const NONFINITE_INPUT: u32 = 1 << 0;
+    /// The state or reference slice was shorter than the order needs: `u = 0`, no adaptation.
+    pub const BAD_LENGTH: u32 = 1 << 1;
+    /// The output limit clipped the command.
+    pub const SATURATED: u32 = 1 << 2;
+    /// Adaptation was frozen or projected because the output saturated.
+    pub const ADAPTATION_HELD: u32 = 1 << 3;
+    /// `s2` came from the known terms only (first sample after a reset).
+    pub const S2_UNINITIALISED: u32 = 1 << 4;
+    /// The adaptive state overflowed and was restored to its initial values.
+    pub const STATE_RESET: u32 = 1 << 5;
+    /// Any flag that means the command is the safe output rather than the control law's.
+    pub const SAFE_OUTPUT: u32 = NONFINITE_INPUT | BAD_LENGTH | STATE_RESET;
+}
+
+/// The compensation term `u_r`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Compensation {
+    /// Theorem 1: `u_r = -D_hat sgn(e_s)`, `w' = -gamma1 e_s A^T h`, `D' = gamma2 |e_s|`.
+    Switching,
+    /// Theorem 2: `u_r = -D_hat sat(e_s / beta)`, `w' = -sigma1 w - gamma1 e_s A^T h`,
+    /// `D' = -sigma2 D + gamma2 |e_s|`.
+    Smooth { sigma1: f64, sigma2: f64, beta: f64 },
+}
+
+/// How `s2 = d^T ey'` is obtained (its last term needs `e^(n)`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum S2Estimate {
+    /// Known terms `d_i e^(i)` exactly, plus `d_n` times a backward difference of `e^(n-1)`.
+    #[default]
+    Mixed,
+    /// A backward difference of `s1` as a whole.
+    BackwardDifference,
+    /// Known terms only: the `d_n e^(n)` term is dropped.
+    OmitHighest,
+}
+
+/// What the adaptation does while the output limit clips the command.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum SaturationMode {
+    /// No change to `w_hat` or `D_hat` at all while saturated.
+    #[default]
+    Freeze,
+    /// Keep the sigma-modification; drop only the gradient terms that would drive the command
+    /// further into the limit (the gradient of `w_hat` is parallel to `A^T h`, so projecting it
+    /// out of the saturating direction removes it whole).
+    Project,
+}
+
+/// An optional symmetric limit on the command, `|u| <= max_abs`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OutputLimit {
+    pub max_abs: f64,
+    pub mode: SaturationMode,
+}
+
+/// Everything needed to build an [`Afcmac`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct AfcmacParams {
+    /// `[c_n, ..., c_1]`: `s^n + c_1 s^(n-1) + ... + c_n` must be Hurwitz. Its length is the order.
+    pub c: Vec<f64>,
+    /// `Q`, symmetric positive definite, `n x n`, row-major.
+    pub q: Vec<Vec<f64>>,
+    /// `d` of `s1 = d^T ey`, length `n`.
+    pub d: Vec<f64>,
+    /// The known input gain `g(x) > 0` (constant in the paper's examples).
+    pub g: f64,
+    pub gamma1: f64,
+    pub gamma2: f64,
+    /// `D_hat(0) > 0`.
+    pub d_hat0: f64,
+    /// `w_hat(0)` (zero in the paper).
+    pub w0: [f64; WEIGHTS],
+    pub compensation: Compensation,
+    pub membership: Membership,
+    pub s2_estimate: S2Estimate,
+    /// The sample period `T` in seconds.
+    pub sample_period: f64,
+    pub output_limit: Option<OutputLimit>,
+}
+
+/// A rejected parameter: `key` is the parameter's name (as in [`AfcmacParams`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key}: {reason}")]
+pub struct ParamError {
+    pub key: &'static str,
+    pub reason: String,
+}
+
+fn param(key: &'static str, reason: impl Into<String>) -> ParamError {
+    ParamError { key, reason: reason.into() }
+}
+
+/// One step's command and the controller's internals, for logging and supervision.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepOutput {
+    /// The command to apply (after the output limit; 0 when a safe-output flag is set).
+    pub u: f64,
+    pub u_fcmac: f64,
+    pub u_r: f64,
+    /// `D_hat` and `|w_hat|` used for this command (before this step's update).
+    pub d_hat: f64,
+    pub w_norm: f64,
+    /// Tracking error `e = y - yd`.
+    pub e: f64,
+    /// `e_s = ey^T P b`, the sliding variable of the adaptive laws.
+    pub e_s: f64,
+    pub s1: f64,
+    pub s2: f64,
+    /// Bits from [`flags`].
+    pub flags: u32,
+}
+
+/// The AFCMAC controller. Build it once with [`Afcmac::new`]; [`Afcmac::step`] is the
+/// real-time part.
+#[derive(Clone, Debug)]
+pub struct Afcmac {
+    n: usize,
+    d: [f64; MAX_ORDER],
+    /// `g * P[.., n-1]`, so that `e_s = pb . ey`.
+    pb: [f64; MAX_ORDER],
+    compensation: Compensation,
+    gamma1: f64,
+    gamma2: f64,
+    membership: Membership,
+    s2_estimate: S2Estimate,
+    period: f64,
+    limit: Option<OutputLimit>,
+    w_decay: f64,
+    w_gain: f64,
+    d_decay: f64,
+    d_gain: f64,
+    w0: [f64; WEIGHTS],
+    d_hat0: f64,
+    w: [f64; WEIGHTS],
+    d_hat: f64,
+    /// The previous value the `s2` difference is taken of, if there is one.
+    prev: Option<f64>,
+    design: Design,
+}
+
+/// Exact ZOH discretisation of `x' = -sigma x + r` over `t`: `(exp(-sigma t), gain on r)`.
+fn decay_and_gain(sigma: f64, t: f64) -> (f64, f64) {
+    if sigma == 0.0 {
+        (1.0, t)
+    } else {
+        let decay = (-sigma * t).exp();
+        // -expm1(-sigma t) / sigma keeps precision for small sigma t.
+        (decay, -(-sigma * t).exp_m1() / sigma)
+    }
+}
+
+impl Afcmac {
+    pub fn new(p: &AfcmacParams) -> Result<Afcmac, ParamError> {
+        let design = Design::new(&p.c, &p.q).map_err(|e| match e {
+            DesignError::Order(_) | DesignError::NotHurwitz(_) => param("c", e.to_string()),
+            _ => param("q", e.to_string()),
+        })?;
+        let n = design.order;
+        let positive = |key: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(param(key, format!("must be a finite number > 0, got {v}"))) }
+        };
+        if p.d.len() != n {
+            return Err(param("d", format!("has {} entries but the order (length of c) is {n}", p.d.len())));
+        }
+        if p.d.iter().any(|v| !v.is_finite()) {
+            return Err(param("d", "entries must be finite"));
+        }
+        positive("g", p.g)?;
+        positive("gamma1", p.gamma1)?;
+        positive("gamma2", p.gamma2)?;
+        positive("d_hat0", p.d_hat0)?;
+        positive("sample_period", p.sample_period)?;
+        if p.w0.iter().any(|v| !v.is_finite()) {
+            return Err(param("w0", "entries must be finite"));
+        }
+        match p.membership {
+            Membership::Sigmoid { slope } => positive("membership.slope", slope)?,
+            Membership::Gaussian { center, width } => {
+                positive("membership.center", center)?;
+                positive("membership.width", width)?;
+            }
+            Membership::Linear { half_width } => positive("membership.half_width", half_width)?,
+        }
+        if let Some(l) = p.output_limit {
+            positive("output_limit", l.max_abs)?;
+        }
+        let (mut w_decay, mut w_gain) = (1.0, p.sample_period);
+        let (mut d_decay, mut d_gain) = (1.0, p.sample_period);
+        if let Compensation::Smooth { sigma1, sigma2, beta } = p.compensation {
+            positive("sigma1", sigma1)?;
+            positive("sigma2", sigma2)?;
+            positive("beta", beta)?;
+            let t2 = design.theorem2(sigma1, sigma2);
+            if !t2.holds() {
+                return Err(param(
+                    if sigma1 >= 0.75 * sigma2 { "sigma1" } else { "sigma2" },
+                    format!(
+                        "Theorem 2 needs max(sigma1, 3/4 sigma2) = {:.6} < lambda_min(Q)/lambda_max(P) = {:.6}",
+                        t2.stated, t2.ratio
+                    ),
+                ));
+            }
+            (w_decay, w_gain) = decay_and_gain(sigma1, p.sample_period);
+            (d_decay, d_gain) = decay_and_gain(sigma2, p.sample_period);
+        }
+        let mut d = [0.0; MAX_ORDER];
+        d[..n].copy_from_slice(&p.d);
+        let mut pb = [0.0; MAX_ORDER];
+        for (i, v) in design.p_last_column().into_iter().enumerate() {
+            pb[i] = p.g * v;
+        }
+        Ok(Afcmac {
+            n,
+            d,
+            pb,
+            compensation: p.compensation,
+            gamma1: p.gamma1,
+            gamma2: p.gamma2,
+            membership: p.membership,
+            s2_estimate: p.s2_estimate,
+            period: p.sample_period,
+            limit: p.output_limit,
+            w_decay,
+            w_gain,
+            d_decay,
+            d_gain,
+            w0: p.w0,
+            d_hat0: p.d_hat0,
+            w: p.w0,
+            d_hat: p.d_hat0,
+            prev: None,
+            design,
+        })
+    }
+
+    pub fn order(&self) -> usize {
+        self.n
+    }
+    pub fn design(&self) -> &Design {
+        &self.design
+    }
+    pub fn weights(&self) -> &[f64; WEIGHTS] {
+        &self.w
+    }
+    pub fn d_hat(&self) -> f64 {
+        self.d_hat
+    }
+    pub fn compensation(&self) -> Compensation {
+        self.compensation
+    }
+
+    /// Restores the configured initial weights and `D_hat`, and resets the `s2` estimator.
+    pub fn reset(&mut self) {
+        self.w = self.w0;
+        self.d_hat = self.d_hat0;
+        self.prev = None;
+    }
+
+    /// Forgets the previous sample, so that a gap (a lost sample, a stall) is not
+    /// differentiated across and does not spike `s2`.
+    pub fn reset_s2(&mut self) {
+        self.prev = None;
+    }
+
+    /// Sets the adaptive state, for example from a snapshot. Non-finite values or a
+    /// non-positive `D_hat` are refused (returns false, nothing changed).
+    pub fn set_adaptive_state(&mut self, w: &[f64; WEIGHTS], d_hat: f64) -> bool {
+        if w.iter().all(|v| v.is_finite()) && d_hat.is_finite() && d_hat > 0.0 {
+            self.w = *w;
+            self.d_hat = d_hat;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// One control step. `x = [y, y', ..., y^(n-1)]` is the measured state and
+    /// `yd = [yd, yd', ..., yd^(n)]` the reference and its derivatives at the same instant.
+    pub fn step(&mut self, x: &[f64], yd: &[f64]) -> StepOutput {
+        let n = self.n;
+        let (Some(x), Some(yd)) = (x.get(..n), yd.get(..=n)) else {
+            self.prev = None;
+            return self.safe(flags::BAD_LENGTH);
+        };
+        if x.iter().chain(yd).any(|v| !v.is_finite()) {
+            self.prev = None;
+            return self.safe(flags::NONFINITE_INPUT);
+        }
+        let mut out_flags = 0;
+        let mut ey = [0.0; MAX_ORDER];
+        for i in 0..n {
+            ey[i] = x[i] - yd[i];
+        }
+        let ey = &ey[..n];
+        let d = &self.d[..n];
+        let s1 = dot(d, ey);
+        // d_1 e' + ... + d_{n-1} e^(n-1): every term of s2 but the last.
+        let known: f64 = (0..n - 1).map(|i| d[i] * ey[i + 1]).sum();
+        let (s2, next_prev) = match self.s2_estimate {
+            S2Estimate::OmitHighest => (known, None),
+            S2Estimate::BackwardDifference => (self.prev.map_or(known, |p| (s1 - p) / self.period), Some(s1)),
+            S2Estimate::Mixed => {
+                let last = ey[n - 1];
+                (self.prev.map_or(known, |p| known + d[n - 1] * (last - p) / self.period), Some(last))
+            }
+        };
+        if next_prev.is_some() && self.prev.is_none() {
+            out_flags |= flags::S2_UNINITIALISED;
+        }
+
+        let h = fcmac::firing(&self.membership, s1, s2);
+        let a = fcmac::regressor(&h);
+        let u_fcmac = dot(&a, &self.w);
+        let e_s = dot(&self.pb[..n], ey);
+        let switch = match self.compensation {
+            Compensation::Switching => signum0(e_s),
+            Compensation::Smooth { beta, .. } => (e_s / beta).clamp(-1.0, 1.0),
+        };
+        let u_r = -self.d_hat * switch;
+        let raw = u_fcmac + u_r;
+        let w_norm = dot(&self.w, &self.w).sqrt();
+        let d_hat = self.d_hat;
+
+        // Output limit: which way (if any) the command is pushing past it.
+        let (u, push) = match self.limit {
+            Some(l) if raw > l.max_abs => (l.max_abs, 1.0),
+            Some(l) if raw < -l.max_abs => (-l.max_abs, -1.0),
+            _ => (raw, 0.0),
+        };
+        if push != 0.0 {
+            out_flags |= flags::SATURATED;
+        }
+
+        // Gradient terms (per second) of the adaptive laws.
+        let mut gw = -self.gamma1 * e_s;
+        let mut gd = self.gamma2 * e_s.abs();
+        let mut adapt = true;
+        if push != 0.0 {
+            out_flags |= flags::ADAPTATION_HELD;
+            match self.limit.map(|l| l.mode) {
+                Some(SaturationMode::Project) => {
+                    // d(u_fcmac) = gw |A^T h|^2 dt, d(u_r) = -switch dD.
+                    if gw * push > 0.0 {
+                        gw = 0.0;
+                    }
+                    if -switch * push > 0.0 {
+                        gd = 0.0;
+                    }
+                }
+                _ => adapt = false,
+            }
+        }
+        if adapt {
+            let step = self.w_gain * gw;
+            for (wj, aj) in self.w.iter_mut().zip(a.iter()) {
+                *wj = self.w_decay * *wj + step * aj;
+            }
+            self.d_hat = self.d_decay * self.d_hat + self.d_gain * gd;
+        }
+        self.prev = next_prev;
+
+        let out = StepOutput {
+            u,
+            u_fcmac,
+            u_r,
+            d_hat,
+            w_norm,
+            e: ey[0],
+            e_s,
+            s1,
+            s2,
+            flags: out_flags,
+        };
+        let state_ok = self.d_hat.is_finite() && self.w.iter().sum::<f64>().is_finite();
+        if !(state_ok && u.is_finite() && e_s.is_finite() && s2.is_finite()) {
+            self.reset();
+            return StepOutput { flags: out_flags | flags::STATE_RESET, ..self.safe(0) };
+        }
+        out
+    }
+
+    fn safe(&self, flag: u32) -> StepOutput {
+        StepOutput {
+            u: 0.0,
+            d_hat: self.d_hat,
+            w_norm: dot(&self.w, &self.w).sqrt(),
+            flags: flag,
+            ..StepOutput::default()
+        }
+    }
+}
+
+/// The signum of eq. (27): zero at zero.
+fn signum0(v: f64) -> f64 {
+    if v > 0.0 {
+        1.0
+    } else if v < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}

@@ -1,0 +1,68 @@
+//! Plant models: the three examples of Wu, Tsai, Chang and Wang (2006) and the fixed-step RK4
+//! integrator they share.
+//!
+//! A [`Plant`] holds its state `x = [y, y', ..., y^(n-1)]` and advances it over a period with the
+//! input held (zero-order hold). The same models serve the offline simulator, the HAL's simulator
+//! backend and the virtual servo, so they never allocate, read a clock or panic after
+//! construction.
+//!
+//! - [`Pendulum`]: Example 1, an inverted pendulum with stick-slip joint friction (eq. 64-66).
+//! - [`Robot`]: Example 2, a one-link robot with a square-wave disturbance (eq. 73-74).
+//! - [`ThirdOrder`]: Example 3, a third-order nonlinear system (eq. 78).
+
+mod pendulum;
+mod rk4;
+mod robot;
+mod third_order;
+
+pub use pendulum::{Pendulum, PendulumParams};
+pub use rk4::rk4;
+pub use robot::{Robot, RobotParams};
+pub use third_order::{ExpTerm, ThirdOrder};
+
+/// A plant of order `n`: `x^(n) = f(x, t) + g(x) u`.
+pub trait Plant {
+    /// `n`, the number of state entries.
+    fn order(&self) -> usize;
+    /// `[y, y', ..., y^(n-1)]`.
+    fn state(&self) -> &[f64];
+    /// Advances the state from `t` to `t + dt` with `u` held, in `substeps` RK4 steps.
+    fn advance(&mut self, t: f64, u: f64, dt: f64, substeps: u32);
+}
+
+/// A square wave of amplitude `magnitude`: `+magnitude` for the first half of each period.
+pub fn square(t: f64, period: f64, magnitude: f64) -> f64 {
+    if (t / period).rem_euclid(1.0) < 0.5 { magnitude } else { -magnitude }
+}
+
+/// The plants the configuration can name, behind one type for static dispatch.
+#[derive(Clone, Debug)]
+pub enum PlantModel {
+    Pendulum(Pendulum),
+    Robot(Robot),
+    ThirdOrder(ThirdOrder),
+}
+
+impl Plant for PlantModel {
+    fn order(&self) -> usize {
+        match self {
+            PlantModel::Pendulum(p) => p.order(),
+            PlantModel::Robot(p) => p.order(),
+            PlantModel::ThirdOrder(p) => p.order(),
+        }
+    }
+    fn state(&self) -> &[f64] {
+        match self {
+            PlantModel::Pendulum(p) => p.state(),
+            PlantModel::Robot(p) => p.state(),
+            PlantModel::ThirdOrder(p) => p.state(),
+        }
+    }
+    fn advance(&mut self, t: f64, u: f64, dt: f64, substeps: u32) {
+        match self {
+            PlantModel::Pendulum(p) => p.advance(t, u, dt, substeps),
+            PlantModel::Robot(p) => p.advance(t, u, dt, substeps),
+            PlantModel::ThirdOrder(p) => p.advance(t, u, dt, substeps),
+        }
+    }
+}
