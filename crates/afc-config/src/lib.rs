@@ -1,0 +1,390 @@
+//! Configuration of one runnable setup, read from TOML in two phases: the file as written
+//! ([`raw`], unknown keys rejected) and the validated [`Config`], from which the plant, the
+//! reference model and the controller are built. Every error names the file, the key and the
+//! reason, for example `configs/x.toml: controller.c: c is not Hurwitz ...`.
+//!
+//! Every key and its default is documented in configs/README.md.
+
+pub mod raw;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use afcmac::{
+    Afcmac, AfcmacParams, Compensation, Membership, OutputLimit, ReferenceModel, S2Estimate, SaturationMode, Signal,
+    WEIGHTS,
+};
+use plant::{ExpTerm, Pendulum, PendulumParams, PlantModel, Robot, RobotParams, ThirdOrder};
+
+/// A configuration that could not be read or is not valid.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    /// Dotted key, for example `controller.gamma1` (empty when the whole file is at fault).
+    pub key: String,
+    pub reason: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.key.is_empty() {
+            write!(f, "{}: {}", self.file.display(), self.reason)
+        } else {
+            write!(f, "{}: {}: {}", self.file.display(), self.key, self.reason)
+        }
+    }
+}
+
+/// The run: its length, sample period and the simulator's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunConfig {
+    pub duration: f64,
+    pub sample_period: f64,
+    /// `duration / sample_period`, checked to be a whole number.
+    pub steps: u64,
+    /// RK4 steps of the plant per sample.
+    pub substeps: u32,
+    /// Samples between computing a command and applying it.
+    pub command_delay: u32,
+}
+
+/// Which plant, with its parameters and initial state.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlantConfig {
+    Pendulum { params: PendulumParams, initial: [f64; 2] },
+    Robot { params: RobotParams, initial: [f64; 2] },
+    ThirdOrder { exp_term: ExpTerm, initial: [f64; 3] },
+}
+
+impl PlantConfig {
+    pub fn name(&self) -> &'static str {
+        match self {
+            PlantConfig::Pendulum { .. } => "pendulum",
+            PlantConfig::Robot { .. } => "robot",
+            PlantConfig::ThirdOrder { .. } => "third_order",
+        }
+    }
+    pub fn order(&self) -> usize {
+        match self {
+            PlantConfig::ThirdOrder { .. } => 3,
+            _ => 2,
+        }
+    }
+    pub fn build(&self) -> PlantModel {
+        match *self {
+            PlantConfig::Pendulum { params, initial } => PlantModel::Pendulum(Pendulum::new(params, initial)),
+            PlantConfig::Robot { params, initial } => PlantModel::Robot(Robot::new(params, initial)),
+            PlantConfig::ThirdOrder { exp_term, initial } => PlantModel::ThirdOrder(ThirdOrder::new(exp_term, initial)),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceConfig {
+    pub coefficients: Vec<f64>,
+    pub gain: f64,
+    pub initial: Vec<f64>,
+    pub signal: Signal,
+}
+
+/// A validated configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub path: PathBuf,
+    pub run: RunConfig,
+    pub plant: PlantConfig,
+    pub reference: ReferenceConfig,
+    pub controller: AfcmacParams,
+    /// Conditions that do not stop the run but deserve to be read (printed by `afc check`).
+    pub warnings: Vec<String>,
+}
+
+impl Config {
+    /// Reads and validates a file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError { file: path.into(), key: String::new(), reason: format!("cannot read: {e}") })?;
+        Config::parse(&text, path)
+    }
+
+    /// Validates `text`, reporting errors against `path`.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let err = |key: &str, reason: String| ConfigError { file: path.into(), key: key.into(), reason };
+        // Non-finite numbers first: TOML allows nan and inf, and this walk can name the key.
+        let table: toml::Table = text.parse().map_err(|e: toml::de::Error| toml_error(path, text, &e))?;
+        if let Some(key) = first_non_finite(&table, "") {
+            return Err(err(&key, "must be a finite number (NaN and infinity are not allowed)".into()));
+        }
+        let file: raw::File = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
+        validate(file, path)
+    }
+
+    pub fn build_plant(&self) -> PlantModel {
+        self.plant.build()
+    }
+
+    pub fn build_reference(&self) -> ReferenceModel {
+        let r = &self.reference;
+        ReferenceModel::new(&r.coefficients, r.gain, &r.initial, r.signal.clone(), self.run.sample_period)
+            .expect("validated at load")
+    }
+
+    pub fn build_controller(&self) -> Afcmac {
+        Afcmac::new(&self.controller).expect("validated at load")
+    }
+
+    /// A short name for the setup: the file's stem.
+    pub fn name(&self) -> String {
+        self.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    }
+}
+
+fn first_non_finite(table: &toml::Table, prefix: &str) -> Option<String> {
+    fn walk(v: &toml::Value, key: String) -> Option<String> {
+        match v {
+            toml::Value::Float(f) if !f.is_finite() => Some(key),
+            toml::Value::Table(t) => first_non_finite(t, &key),
+            toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, v)| walk(v, format!("{key}[{i}]"))),
+            _ => None,
+        }
+    }
+    table.iter().find_map(|(k, v)| walk(v, if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }))
+}
+
+/// Turns a TOML or serde error into one that names the key: the table header above the error's
+/// position, and the key on its line.
+fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
+    let mut key = String::new();
+    let mut line_no = 0;
+    if let Some(span) = e.span() {
+        let start = span.start.min(text.len());
+        line_no = text[..start].matches('\n').count() + 1;
+        let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
+        let line = text[line_start..].lines().next().unwrap_or("").trim();
+        let table = text[..line_start]
+            .lines()
+            .rev()
+            .map(str::trim)
+            .find(|l| l.starts_with('[') && l.ends_with(']'))
+            .map(|l| l.trim_matches(|c| c == '[' || c == ']').trim().to_string());
+        if line.starts_with('[') {
+            key = line.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+        } else if let Some((k, _)) = line.split_once('=') {
+            let k = k.trim();
+            key = match table {
+                Some(t) => format!("{t}.{k}"),
+                None => k.to_string(),
+            };
+        } else if let Some(t) = table {
+            key = t;
+        }
+    }
+    let reason = e.message().trim().to_string();
+    let reason = if line_no > 0 { format!("{reason} (line {line_no})") } else { reason };
+    ConfigError { file: path.into(), key, reason }
+}
+
+fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
+    let err = |key: &str, reason: String| ConfigError { file: path.into(), key: key.into(), reason };
+    let mut warnings = Vec::new();
+
+    // [run]
+    let r = &file.run;
+    if !(r.duration > 0.0) {
+        return Err(err("run.duration", format!("must be > 0 s, got {}", r.duration)));
+    }
+    if !(r.sample_period > 0.0) {
+        return Err(err("run.sample_period", format!("must be > 0 s, got {}", r.sample_period)));
+    }
+    let samples = r.duration / r.sample_period;
+    let steps = samples.round();
+    if (samples - steps).abs() > 1e-6 * steps.max(1.0) || steps < 1.0 {
+        return Err(err(
+            "run.sample_period",
+            format!(
+                "{} s does not fit the run: run.duration = {} s is {samples:.4} samples, not a whole number",
+                r.sample_period, r.duration
+            ),
+        ));
+    }
+    if steps > 1e10 {
+        return Err(err("run.duration", format!("{steps} samples is more than a run can hold")));
+    }
+    if r.substeps == 0 || r.substeps > 10_000 {
+        return Err(err("run.substeps", format!("must be in 1..=10000, got {}", r.substeps)));
+    }
+    if r.command_delay > 1000 {
+        return Err(err("run.command_delay", format!("must be at most 1000 samples, got {}", r.command_delay)));
+    }
+    let run = RunConfig {
+        duration: r.duration,
+        sample_period: r.sample_period,
+        steps: steps as u64,
+        substeps: r.substeps,
+        command_delay: r.command_delay,
+    };
+
+    // [plant]
+    let positive = |key: &str, v: f64| if v > 0.0 { Ok(v) } else { Err(err(key, format!("must be > 0, got {v}"))) };
+    let non_negative = |key: &str, v: f64| if v >= 0.0 { Ok(v) } else { Err(err(key, format!("must be >= 0, got {v}"))) };
+    let initial_n = |v: &[f64], n: usize| -> Result<Vec<f64>, ConfigError> {
+        if v.len() == n {
+            Ok(v.to_vec())
+        } else {
+            Err(err("plant.initial_state", format!("has {} entries, the plant's order is {n}", v.len())))
+        }
+    };
+    let plant = match file.plant {
+        raw::Plant::Pendulum { initial_state, m, l, m_load, tau_c, c_v, tau_s, g0 } => {
+            let d = PendulumParams::default();
+            let params = PendulumParams {
+                m: positive("plant.m", m.unwrap_or(d.m))?,
+                l: positive("plant.l", l.unwrap_or(d.l))?,
+                m_load: non_negative("plant.m_load", m_load.unwrap_or(d.m_load))?,
+                tau_c: non_negative("plant.tau_c", tau_c.unwrap_or(d.tau_c))?,
+                c_v: non_negative("plant.c_v", c_v.unwrap_or(d.c_v))?,
+                tau_s: non_negative("plant.tau_s", tau_s.unwrap_or(d.tau_s))?,
+                g0: non_negative("plant.g0", g0.unwrap_or(d.g0))?,
+            };
+            if params.tau_s < params.tau_c {
+                return Err(err(
+                    "plant.tau_s",
+                    format!("breakaway torque {} is below the Coulomb friction {}", params.tau_s, params.tau_c),
+                ));
+            }
+            let x = initial_n(&initial_state, 2)?;
+            PlantConfig::Pendulum { params, initial: [x[0], x[1]] }
+        }
+        raw::Plant::Robot { initial_state, m, l, b, g_v, disturbance_magnitude, disturbance_period } => {
+            let d = RobotParams::default();
+            let params = RobotParams {
+                m: positive("plant.m", m.unwrap_or(d.m))?,
+                l: positive("plant.l", l.unwrap_or(d.l))?,
+                b: non_negative("plant.b", b.unwrap_or(d.b))?,
+                g_v: non_negative("plant.g_v", g_v.unwrap_or(d.g_v))?,
+                disturbance_magnitude: non_negative(
+                    "plant.disturbance_magnitude",
+                    disturbance_magnitude.unwrap_or(d.disturbance_magnitude),
+                )?,
+                disturbance_period: positive(
+                    "plant.disturbance_period",
+                    disturbance_period.unwrap_or(d.disturbance_period),
+                )?,
+            };
+            let x = initial_n(&initial_state, 2)?;
+            PlantConfig::Robot { params, initial: [x[0], x[1]] }
+        }
+        raw::Plant::ThirdOrder { initial_state, exp_term } => {
+            let x = initial_n(&initial_state, 3)?;
+            let exp_term = match exp_term {
+                raw::ExpTerm::Abs => ExpTerm::Abs,
+                raw::ExpTerm::Square => ExpTerm::Square,
+            };
+            PlantConfig::ThirdOrder { exp_term, initial: [x[0], x[1], x[2]] }
+        }
+    };
+    let n = plant.order();
+
+    // [controller]
+    let c = file.controller;
+    if c.c.len() != n {
+        return Err(err(
+            "controller.c",
+            format!("has {} entries (order {}) but plant `{}` is of order {n}", c.c.len(), c.c.len(), plant.name()),
+        ));
+    }
+    let compensation = match c.compensation {
+        raw::Compensation::Switching => {
+            for (key, v) in [("controller.sigma1", c.sigma1), ("controller.sigma2", c.sigma2), ("controller.beta", c.beta)] {
+                if v.is_some() {
+                    return Err(err(key, "is only used with compensation = \"smooth\" (Theorem 2)".into()));
+                }
+            }
+            Compensation::Switching
+        }
+        raw::Compensation::Smooth => {
+            let need = |key: &str, v: Option<f64>| {
+                v.ok_or_else(|| err(key, "is required with compensation = \"smooth\" (Theorem 2)".into()))
+            };
+            Compensation::Smooth {
+                sigma1: need("controller.sigma1", c.sigma1)?,
+                sigma2: need("controller.sigma2", c.sigma2)?,
+                beta: need("controller.beta", c.beta)?,
+            }
+        }
+    };
+    let w0 = match &c.w0 {
+        None => [0.0; WEIGHTS],
+        Some(v) if v.len() == WEIGHTS => core::array::from_fn(|i| v[i]),
+        Some(v) => return Err(err("controller.w0", format!("has {} entries, the FCMAC has {WEIGHTS} weights", v.len()))),
+    };
+    let params = AfcmacParams {
+        c: c.c,
+        q: c.q,
+        d: c.d,
+        g: c.g,
+        gamma1: c.gamma1,
+        gamma2: c.gamma2,
+        d_hat0: c.d_hat0,
+        w0,
+        compensation,
+        membership: match c.membership {
+            raw::Membership::Sigmoid { slope } => Membership::Sigmoid { slope },
+            raw::Membership::Gaussian { center, width } => Membership::Gaussian { center, width },
+            raw::Membership::Linear { half_width } => Membership::Linear { half_width },
+        },
+        s2_estimate: match c.s2_estimate {
+            raw::S2Estimate::Mixed => S2Estimate::Mixed,
+            raw::S2Estimate::BackwardDifference => S2Estimate::BackwardDifference,
+            raw::S2Estimate::OmitHighest => S2Estimate::OmitHighest,
+        },
+        sample_period: run.sample_period,
+        output_limit: c.output_limit.map(|max_abs| OutputLimit {
+            max_abs,
+            mode: match c.saturation_mode {
+                raw::SaturationMode::Freeze => SaturationMode::Freeze,
+                raw::SaturationMode::Project => SaturationMode::Project,
+            },
+        }),
+    };
+    let ctrl = Afcmac::new(&params).map_err(|e| {
+        let key = if e.key == "sample_period" { "run.sample_period".to_string() } else { format!("controller.{}", e.key) };
+        err(&key, e.reason)
+    })?;
+    if let Compensation::Smooth { sigma1, sigma2, .. } = compensation {
+        let t = ctrl.design().theorem2(sigma1, sigma2);
+        if !t.case1_holds() {
+            warnings.push(format!(
+                "controller.sigma1/sigma2: max(sigma1, sigma2) = {:.6} >= lambda_min(Q)/lambda_max(P) = {:.6}: \
+                 Theorem 2's condition holds, but the stricter bound its proof's Case 1 uses (eq. 51) does not",
+                t.case1, t.ratio
+            ));
+        }
+    }
+
+    // [reference]
+    let rf = file.reference;
+    if rf.coefficients.len() != n {
+        return Err(err(
+            "reference.coefficients",
+            format!("has {} entries, the plant's order is {n}", rf.coefficients.len()),
+        ));
+    }
+    let initial = rf.initial_state.unwrap_or_else(|| vec![0.0; n]);
+    if initial.len() != n {
+        return Err(err("reference.initial_state", format!("has {} entries, the order is {n}", initial.len())));
+    }
+    let signal = match rf.signal {
+        raw::Signal::Constant { value } => Signal::Constant { value },
+        raw::Signal::Square { period, low, high, duty } => Signal::Square { period, low, high, duty },
+        raw::Signal::Step { at, before, after } => Signal::Step { at, before, after },
+        raw::Signal::Piecewise { durations, values } => Signal::Piecewise { durations, values },
+        raw::Signal::Sine { amplitude, frequency, phase, offset } => Signal::Sine { amplitude, frequency, phase, offset },
+    };
+    let reference = ReferenceConfig { coefficients: rf.coefficients, gain: rf.gain, initial, signal };
+    ReferenceModel::new(&reference.coefficients, reference.gain, &reference.initial, reference.signal.clone(), run.sample_period)
+        .map_err(|e| err("reference", e))?;
+
+    Ok(Config { path: path.into(), run, plant, reference, controller: params, warnings })
+}

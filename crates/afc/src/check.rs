@@ -1,0 +1,96 @@
+//! `afc check CONFIG`: validate and print the design.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use afc_config::Config;
+use afcmac::Compensation;
+use anyhow::Result;
+use nalgebra::DMatrix;
+
+pub fn run(path: &Path) -> Result<()> {
+    let cfg = Config::load(path)?;
+    print!("{}", report(&cfg));
+    for w in &cfg.warnings {
+        eprintln!("afc: warning: {}: {w}", cfg.path.display());
+    }
+    Ok(())
+}
+
+fn matrix(out: &mut String, name: &str, m: &DMatrix<f64>) {
+    for i in 0..m.nrows() {
+        let lead = if i == 0 { format!("{name} =") } else { String::new() };
+        let row: String = (0..m.ncols()).map(|j| format!("{:10.4}", m[(i, j)])).collect();
+        let _ = writeln!(out, "  {lead:<4} [{row} ]");
+    }
+}
+
+/// The design report `afc check` prints.
+pub fn report(cfg: &Config) -> String {
+    let ctrl = cfg.build_controller();
+    let d = ctrl.design();
+    let mut s = String::new();
+    let _ = writeln!(s, "{}: valid", cfg.path.display());
+    let _ = writeln!(
+        s,
+        "  plant: {} (order {}), {} s at {} s ({} samples), {} RK4 substep(s), command delay {} sample(s)",
+        cfg.plant.name(),
+        cfg.plant.order(),
+        cfg.run.duration,
+        cfg.run.sample_period,
+        cfg.run.steps,
+        cfg.run.substeps,
+        cfg.run.command_delay
+    );
+    let comp = match cfg.controller.compensation {
+        Compensation::Switching => "Theorem 1 (switching compensation)".to_string(),
+        Compensation::Smooth { sigma1, sigma2, beta } => {
+            format!("Theorem 2 (smooth compensation), sigma1 = {sigma1}, sigma2 = {sigma2}, beta = {beta}")
+        }
+    };
+    let _ = writeln!(s, "  controller: {comp}");
+    matrix(&mut s, "F", &d.f);
+    matrix(&mut s, "Q", &d.q);
+    matrix(&mut s, "P", &d.p);
+    let poles: Vec<String> = d
+        .poles
+        .iter()
+        .map(|&(re, im)| if im.abs() < 1e-12 { format!("{re:.4}") } else { format!("{re:.4}{im:+.4}i") })
+        .collect();
+    let _ = writeln!(s, "  poles of the error dynamics: {} (Hurwitz)", poles.join(", "));
+    let _ = writeln!(
+        s,
+        "  lambda_min(Q) = {:.4}, lambda_max(P) = {:.4}, lambda_min(Q)/lambda_max(P) = {:.4}",
+        d.lambda_min_q,
+        d.lambda_max_p,
+        d.ratio()
+    );
+    match cfg.controller.compensation {
+        Compensation::Smooth { sigma1, sigma2, .. } => {
+            let t = d.theorem2(sigma1, sigma2);
+            let verdict = |ok: bool| if ok { "holds" } else { "broken" };
+            let _ = writeln!(
+                s,
+                "  Theorem 2: max(sigma1, 3/4 sigma2) = {:.6} < {:.4}: {}",
+                t.stated,
+                t.ratio,
+                verdict(t.holds())
+            );
+            let _ = writeln!(
+                s,
+                "  Theorem 2, proof's Case 1 (eq. 51): max(sigma1, sigma2) = {:.6} < {:.4}: {}",
+                t.case1,
+                t.ratio,
+                verdict(t.case1_holds())
+            );
+        }
+        Compensation::Switching => {
+            let _ = writeln!(
+                s,
+                "  Theorem 1: gamma1 = {} > 0, gamma2 = {} > 0: holds",
+                cfg.controller.gamma1, cfg.controller.gamma2
+            );
+        }
+    }
+    s
+}
