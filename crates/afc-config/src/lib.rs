@@ -181,6 +181,12 @@ fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
         }
     }
     let reason = e.message().trim().to_string();
+    // Inside tagged tables serde reports an unknown key against the table: name the key itself.
+    if let Some(name) = reason.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
+        if !key.is_empty() && key.rsplit('.').next() != Some(name) {
+            key = format!("{key}.{name}");
+        }
+    }
     let reason = if line_no > 0 { format!("{reason} (line {line_no})") } else { reason };
     ConfigError { file: path.into(), key, reason }
 }

@@ -184,8 +184,8 @@ fn decay_and_gain(sigma: f64, t: f64) -> (f64, f64) {
 impl Afcmac {
     pub fn new(p: &AfcmacParams) -> Result<Afcmac, ParamError> {
         let design = Design::new(&p.c, &p.q).map_err(|e| match e {
-            DesignError::Order(_) | DesignError::NotHurwitz(_) => param("c", e.to_string()),
-            _ => param("q", e.to_string()),
+            DesignError::Order(_) | DesignError::NotHurwitz(_) => param("c", format!("c = {:?} {e}", p.c)),
+            _ => param("q", format!("Q {e}")),
         })?;
         let n = design.order;
         let positive = |key: &'static str, v: f64| {
@@ -430,5 +430,191 @@ fn signum0(v: f64) -> f64 {
         -1.0
     } else {
         0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ex1(compensation: Compensation) -> AfcmacParams {
+        AfcmacParams {
+            c: vec![1.0, 2.0],
+            q: vec![vec![10.0, 0.0], vec![0.0, 10.0]],
+            d: vec![1.0, 0.001],
+            g: 1.0,
+            gamma1: 30.0,
+            gamma2: 0.05,
+            d_hat0: 10.0,
+            w0: [0.0; WEIGHTS],
+            compensation,
+            membership: Membership::default(),
+            s2_estimate: S2Estimate::Mixed,
+            sample_period: 0.001,
+            output_limit: None,
+        }
+    }
+
+    const SMOOTH: Compensation = Compensation::Smooth { sigma1: 0.5, sigma2: 0.01, beta: 1.0 };
+
+    #[test]
+    fn e_s_is_5e_plus_5e_dot_for_example_1() {
+        let mut c = Afcmac::new(&ex1(SMOOTH)).unwrap();
+        let out = c.step(&[0.3, -0.1], &[0.1, 0.2, 0.0]);
+        // e = 0.2, e' = -0.3.
+        assert!((out.e - 0.2).abs() < 1e-15);
+        assert!((out.e_s - (5.0 * 0.2 + 5.0 * -0.3)).abs() < 1e-12);
+        assert!((out.s1 - (0.2 + 0.001 * -0.3)).abs() < 1e-15);
+        // First sample: s2 from the known terms only.
+        assert!((out.s2 - -0.3).abs() < 1e-15);
+        assert_ne!(out.flags & flags::S2_UNINITIALISED, 0);
+        // u_r = -D sat(e_s / beta) with the initial D_hat and zero weights.
+        assert_eq!(out.u_fcmac, 0.0);
+        assert!((out.u_r - -10.0 * (-0.5f64)).abs() < 1e-12);
+        assert_eq!(out.u, out.u_fcmac + out.u_r);
+    }
+
+    #[test]
+    fn adaptive_laws_follow_their_exact_discretisation() {
+        let p = ex1(SMOOTH);
+        let mut c = Afcmac::new(&p).unwrap();
+        let out = c.step(&[0.1, 0.0], &[0.0, 0.0, 0.0]);
+        let h = fcmac::firing(&p.membership, out.s1, out.s2);
+        let a = fcmac::regressor(&h);
+        let t = p.sample_period;
+        let gain = (1.0 - (-0.5 * t).exp()) / 0.5;
+        for j in 0..WEIGHTS {
+            let expected = gain * -30.0 * out.e_s * a[j];
+            assert!((c.weights()[j] - expected).abs() < 1e-15);
+        }
+        let d_expected = (-0.01 * t).exp() * 10.0 + (1.0 - (-0.01 * t).exp()) / 0.01 * 0.05 * out.e_s.abs();
+        assert!((c.d_hat() - d_expected).abs() < 1e-13);
+    }
+
+    #[test]
+    fn switching_compensation_uses_the_sign_with_zero_at_zero() {
+        let mut c = Afcmac::new(&ex1(Compensation::Switching)).unwrap();
+        assert_eq!(c.step(&[0.0, 0.0], &[0.0, 0.0, 0.0]).u_r, 0.0);
+        assert_eq!(c.step(&[1e-9, 0.0], &[0.0, 0.0, 0.0]).u_r, -10.0);
+        let d = c.d_hat();
+        assert_eq!(c.step(&[-1e-9, 0.0], &[0.0, 0.0, 0.0]).u_r, d);
+    }
+
+    #[test]
+    fn non_finite_input_gives_the_safe_output_and_no_adaptation() {
+        let mut c = Afcmac::new(&ex1(SMOOTH)).unwrap();
+        c.step(&[0.1, 0.0], &[0.0, 0.0, 0.0]);
+        let (w, d) = (*c.weights(), c.d_hat());
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for (x, yd) in [([bad, 0.0], [0.0, 0.0, 0.0]), ([0.0, 0.0], [0.0, 0.0, bad])] {
+                let out = c.step(&x, &yd);
+                assert_eq!(out.u, 0.0);
+                assert_ne!(out.flags & flags::NONFINITE_INPUT, 0);
+                assert_eq!((*c.weights(), c.d_hat()), (w, d), "adapted on bad input");
+            }
+        }
+        // Too short: flagged, not a panic.
+        let out = c.step(&[0.0], &[0.0, 0.0, 0.0]);
+        assert_ne!(out.flags & flags::BAD_LENGTH, 0);
+        // After the bad sample the s2 estimator starts over (no difference across the gap).
+        let out = c.step(&[0.1, 0.0], &[0.0, 0.0, 0.0]);
+        assert_ne!(out.flags & flags::S2_UNINITIALISED, 0);
+        assert!(out.u.is_finite());
+    }
+
+    #[test]
+    fn huge_inputs_never_produce_a_non_finite_command() {
+        let mut c = Afcmac::new(&ex1(SMOOTH)).unwrap();
+        for k in 0..200 {
+            let v = if k % 2 == 0 { 1e300 } else { -1e300 };
+            let out = c.step(&[v, -v], &[0.0, 0.0, 0.0]);
+            assert!(out.u.is_finite());
+            assert!(c.weights().iter().all(|w| w.is_finite()) && c.d_hat().is_finite());
+        }
+    }
+
+    #[test]
+    fn reset_s2_forgets_the_previous_sample() {
+        let mut c = Afcmac::new(&ex1(SMOOTH)).unwrap();
+        c.step(&[0.0, 0.0], &[0.0, 0.0, 0.0]);
+        let jump = c.step(&[0.0, 1.0], &[0.0, 0.0, 0.0]);
+        // Mixed: s2 = d1 e' + d2 (e'_k - e'_{k-1}) / T = 1 + 0.001 * 1000.
+        assert!((jump.s2 - 2.0).abs() < 1e-9);
+        c.reset_s2();
+        let after = c.step(&[0.0, 1.0], &[0.0, 0.0, 0.0]);
+        assert_eq!(after.s2, 1.0);
+    }
+
+    fn limited(mode: SaturationMode) -> Afcmac {
+        let mut p = ex1(SMOOTH);
+        p.output_limit = Some(OutputLimit { max_abs: 2.0, mode });
+        Afcmac::new(&p).unwrap()
+    }
+
+    #[test]
+    fn output_limit_freezes_adaptation_while_saturated() {
+        let mut c = limited(SaturationMode::Freeze);
+        // e_s = 5 * -1 = -5: u_r = +10 > 2.
+        let out = c.step(&[-1.0, 0.0], &[0.0, 0.0, 0.0]);
+        assert_eq!(out.u, 2.0);
+        assert_ne!(out.flags & flags::SATURATED, 0);
+        assert_ne!(out.flags & flags::ADAPTATION_HELD, 0);
+        assert_eq!(c.weights(), &[0.0; WEIGHTS]);
+        assert_eq!(c.d_hat(), 10.0);
+    }
+
+    #[test]
+    fn projection_removes_only_the_winding_direction() {
+        let mut c = limited(SaturationMode::Project);
+        // Saturated high with e_s < 0: the gradient raises u_fcmac (winds up) and raises D_hat,
+        // which raises u_r: both dropped; the sigma decay still acts on D_hat.
+        let out = c.step(&[-1.0, 0.0], &[0.0, 0.0, 0.0]);
+        assert_eq!(out.u, 2.0);
+        assert_eq!(c.weights(), &[0.0; WEIGHTS]);
+        assert!(c.d_hat() < 10.0);
+        // Now push weights negative, then saturate low with e_s < 0: the gradient would raise
+        // u_fcmac, out of the limit, so it is kept.
+        let mut c = limited(SaturationMode::Project);
+        c.set_adaptive_state(&[-1.0; WEIGHTS], 0.1);
+        let out = c.step(&[-0.01, 0.0], &[0.0, 0.0, 0.0]);
+        assert_eq!(out.u, -2.0);
+        assert!(c.weights()[0] > -1.0, "unwinding gradient was dropped");
+    }
+
+    #[test]
+    fn works_for_first_and_fourth_order() {
+        for c_vec in [vec![2.0], vec![1.0, 4.0, 6.0, 4.0]] {
+            let n = c_vec.len();
+            let mut p = ex1(SMOOTH);
+            p.q = (0..n).map(|i| (0..n).map(|j| if i == j { 1.0 } else { 0.0 }).collect()).collect();
+            p.d = vec![1.0; n];
+            p.c = c_vec;
+            p.compensation = Compensation::Smooth { sigma1: 0.01, sigma2: 0.01, beta: 1.0 };
+            let mut c = Afcmac::new(&p).unwrap();
+            let x = vec![0.1; n];
+            let yd = vec![0.0; n + 1];
+            let out = c.step(&x, &yd);
+            assert!(out.u.is_finite() && out.flags & flags::SAFE_OUTPUT == 0);
+            let expected_es: f64 = c.design().p_last_column().iter().map(|v| v * 0.1).sum();
+            assert!((out.e_s - expected_es).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn rejects_out_of_range_parameters() {
+        let check = |f: &dyn Fn(&mut AfcmacParams), key: &str| {
+            let mut p = ex1(SMOOTH);
+            f(&mut p);
+            assert_eq!(Afcmac::new(&p).unwrap_err().key, key);
+        };
+        check(&|p| p.gamma1 = -1.0, "gamma1");
+        check(&|p| p.gamma2 = f64::NAN, "gamma2");
+        check(&|p| p.d_hat0 = 0.0, "d_hat0");
+        check(&|p| p.d = vec![1.0], "d");
+        check(&|p| p.sample_period = 0.0, "sample_period");
+        check(&|p| p.compensation = Compensation::Smooth { sigma1: 0.5, sigma2: 0.01, beta: 0.0 }, "beta");
+        check(&|p| p.compensation = Compensation::Smooth { sigma1: 0.7, sigma2: 0.01, beta: 1.0 }, "sigma1");
+        check(&|p| p.output_limit = Some(OutputLimit { max_abs: -1.0, mode: SaturationMode::Freeze }), "output_limit");
+        check(&|p| p.c = vec![1.0, -1.0], "c");
     }
 }

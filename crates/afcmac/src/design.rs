@@ -14,13 +14,13 @@ use crate::MAX_ORDER;
 pub enum DesignError {
     #[error("order {0} is outside 1..={MAX_ORDER}")]
     Order(usize),
-    #[error("Q must be {n} x {n}, got {rows} x {cols}")]
+    #[error("must be {n} x {n}, got {rows} x {cols}")]
     QShape { n: usize, rows: usize, cols: usize },
-    #[error("Q is not symmetric (Q[{i}][{j}] = {a} but Q[{j}][{i}] = {b})")]
+    #[error("is not symmetric (Q[{i}][{j}] = {a} but Q[{j}][{i}] = {b})")]
     QNotSymmetric { i: usize, j: usize, a: f64, b: f64 },
-    #[error("Q is not positive definite (smallest eigenvalue {0:.6})")]
+    #[error("is not positive definite (smallest eigenvalue {0:.6})")]
     QNotPositiveDefinite(f64),
-    #[error("c is not Hurwitz: s^n + c_1 s^(n-1) + ... + c_n has a root with real part {0:.6} >= 0")]
+    #[error("is not Hurwitz: s^n + c_1 s^(n-1) + ... + c_n has a root with real part {0:.6} >= 0")]
     NotHurwitz(f64),
     #[error("a value is not finite")]
     NotFinite,

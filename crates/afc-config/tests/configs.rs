@@ -1,0 +1,135 @@
+//! Every shipped configuration validates, and malformed ones fail with an error that names the
+//! file, the key and the reason.
+
+use std::path::{Path, PathBuf};
+
+use afc_config::Config;
+
+fn configs_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs")
+}
+
+fn shipped() -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(configs_dir())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn every_shipped_config_validates_without_warnings() {
+    let files = shipped();
+    assert!(files.len() >= 8, "expected the paper's eight runs, found {files:?}");
+    for f in files {
+        let cfg = Config::load(&f).unwrap_or_else(|e| panic!("{e}"));
+        assert!(cfg.warnings.is_empty(), "{}: {:?}", f.display(), cfg.warnings);
+        // And each builds its parts.
+        let ctrl = cfg.build_controller();
+        assert_eq!(ctrl.order(), cfg.plant.order());
+        let _ = cfg.build_reference();
+        let _ = cfg.build_plant();
+    }
+}
+
+#[test]
+fn the_papers_runs_are_all_there() {
+    for name in [
+        "ex1-pendulum-thm1",
+        "ex1-pendulum-thm2",
+        "ex1-pendulum-thm2-fine",
+        "ex1-pendulum-fig6-thm1",
+        "ex1-pendulum-fig6-thm2",
+        "ex2-robot-thm2",
+        "ex3-third-order-thm2",
+        "ex3-third-order-thm2-fine",
+    ] {
+        let p = configs_dir().join(format!("{name}.toml"));
+        assert!(p.exists(), "{} is missing", p.display());
+    }
+}
+
+const BASE: &str = include_str!("../../../configs/ex1-pendulum-thm2.toml");
+
+/// Replaces one `key = ...` line (the first one starting with `key =`) in the base config.
+fn with_line(key: &str, replacement: &str) -> String {
+    let mut found = false;
+    let out: Vec<String> = BASE
+        .lines()
+        .map(|l| {
+            if !found && l.trim_start().starts_with(&format!("{key} =")) {
+                found = true;
+                replacement.to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    assert!(found, "no line for {key}");
+    out.join("\n")
+}
+
+fn error_of(text: &str) -> String {
+    match Config::parse(text, Path::new("configs/bad.toml")) {
+        Ok(_) => panic!("accepted:\n{text}"),
+        Err(e) => {
+            let s = e.to_string();
+            assert!(s.starts_with("configs/bad.toml: "), "no file in {s}");
+            s
+        }
+    }
+}
+
+#[test]
+fn malformed_configs_give_clear_errors() {
+    // (what is wrong, the config, the key it must name, a phrase of the reason)
+    let cases: Vec<(&str, String, &str, &str)> = vec![
+        ("unknown key", with_line("gamma1", "gama1 = 30.0"), "controller.gama1", "unknown field"),
+        ("unknown table key in plant", with_line("model", "model = \"pendulum\"\nmass = 2.0"), "plant.mass", "unknown field"),
+        ("missing key", with_line("gamma2", ""), "controller", "missing field `gamma2`"),
+        ("c not Hurwitz", with_line("c", "c = [1.0, -2.0]"), "controller.c", "not Hurwitz"),
+        ("Q not positive definite", with_line("q", "q = [[1.0, 2.0], [2.0, 1.0]]"), "controller.q", "not positive definite"),
+        ("Q not symmetric", with_line("q", "q = [[10.0, 1.0], [0.0, 10.0]]"), "controller.q", "not symmetric"),
+        ("negative gain", with_line("gamma1", "gamma1 = -30.0"), "controller.gamma1", "> 0"),
+        ("beta zero", with_line("beta", "beta = 0.0"), "controller.beta", "> 0"),
+        ("beta negative", with_line("beta", "beta = -1.0"), "controller.beta", "> 0"),
+        ("D_hat(0) not positive", with_line("d_hat0", "d_hat0 = 0.0"), "controller.d_hat0", "> 0"),
+        ("sigma breaks Theorem 2", with_line("sigma1", "sigma1 = 0.6"), "controller.sigma1", "Theorem 2"),
+        ("sigma2 breaks Theorem 2", with_line("sigma2", "sigma2 = 0.8"), "controller.sigma2", "Theorem 2"),
+        ("wrong length of d", with_line("d", "d = [1.0, 0.001, 2.0]"), "controller.d", "3 entries"),
+        ("wrong length of c", with_line("c", "c = [1.0, 2.0, 3.0]"), "controller.c", "order 2"),
+        ("wrong length of the initial state", with_line("initial_state", "initial_state = [0.0]"), "plant.initial_state", "order is 2"),
+        ("NaN", with_line("gamma2", "gamma2 = nan"), "controller.gamma2", "finite"),
+        ("infinity in an array", with_line("d", "d = [1.0, inf]"), "controller.d[1]", "finite"),
+        ("sample period does not fit the run", with_line("sample_period", "sample_period = 0.0007"), "run.sample_period", "does not fit"),
+        ("sample period zero", with_line("sample_period", "sample_period = 0.0"), "run.sample_period", "> 0"),
+        ("sigma with switching", with_line("compensation", "compensation = \"switching\""), "controller.sigma1", "only used"),
+        ("unknown compensation", with_line("compensation", "compensation = \"magic\""), "controller.compensation", "unknown variant"),
+        ("bad square wave period", with_line("period", "period = -32.0"), "reference", "period"),
+        ("not TOML", "[run\nduration = 1".to_string(), "", "line 1"),
+        ("a string for a number", with_line("gamma1", "gamma1 = \"thirty\""), "controller.gamma1", "invalid type"),
+        ("breakaway below Coulomb", with_line("model", "model = \"pendulum\"\ntau_s = 0.01"), "plant.tau_s", "below the Coulomb"),
+    ];
+    for (what, text, key, phrase) in cases {
+        let e = error_of(&text);
+        let expected_key = format!("configs/bad.toml: {key}");
+        assert!(e.starts_with(&expected_key), "{what}: expected key `{key}` in: {e}");
+        assert!(e.contains(phrase), "{what}: expected `{phrase}` in: {e}");
+    }
+}
+
+#[test]
+fn breaking_only_the_proofs_case_1_bound_is_a_warning() {
+    // 3/4 * 0.7 = 0.525 < 0.5858 <= 0.7: Theorem 2 as stated holds, eq. (51) does not.
+    let cfg = Config::parse(&with_line("sigma2", "sigma2 = 0.7"), Path::new("x.toml")).unwrap();
+    assert_eq!(cfg.warnings.len(), 1);
+    assert!(cfg.warnings[0].contains("Case 1"), "{:?}", cfg.warnings);
+}
+
+#[test]
+fn a_missing_file_is_named() {
+    let e = Config::load("does/not/exist.toml").unwrap_err().to_string();
+    assert!(e.starts_with("does/not/exist.toml: cannot read"), "{e}");
+}
