@@ -87,6 +87,27 @@ pub struct ReferenceConfig {
     pub signal: Signal,
 }
 
+/// The summary figures a `[[paper]]` entry can be set against (the keys of `afc sim`'s summary).
+pub const METRICS: &[&str] = &[
+    "max_abs_e",
+    "max_abs_e_after_transient",
+    "max_abs_e_tail",
+    "final_abs_e",
+    "max_abs_u",
+    "chattering_tv_per_s",
+    "final_d_hat",
+    "w_hat_norm",
+];
+
+/// A number the paper reports for this run, and which of our figures is set against it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PaperComparison {
+    pub figure: String,
+    pub metric: String,
+    pub value: f64,
+    pub note: Option<String>,
+}
+
 /// A validated configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -95,6 +116,7 @@ pub struct Config {
     pub plant: PlantConfig,
     pub reference: ReferenceConfig,
     pub controller: AfcmacParams,
+    pub paper: Vec<PaperComparison>,
     /// Conditions that do not stop the run but deserve to be read (printed by `afc check`).
     pub warnings: Vec<String>,
 }
@@ -103,8 +125,11 @@ impl Config {
     /// Reads and validates a file.
     pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError { file: path.into(), key: String::new(), reason: format!("cannot read: {e}") })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: path.into(),
+            key: String::new(),
+            reason: format!("cannot read: {e}"),
+        })?;
         Config::parse(&text, path)
     }
 
@@ -182,10 +207,11 @@ fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
     }
     let reason = e.message().trim().to_string();
     // Inside tagged tables serde reports an unknown key against the table: name the key itself.
-    if let Some(name) = reason.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
-        if !key.is_empty() && key.rsplit('.').next() != Some(name) {
-            key = format!("{key}.{name}");
-        }
+    if let Some(name) = reason.strip_prefix("unknown field `").and_then(|r| r.split('`').next())
+        && !key.is_empty()
+        && key.rsplit('.').next() != Some(name)
+    {
+        key = format!("{key}.{name}");
     }
     let reason = if line_no > 0 { format!("{reason} (line {line_no})") } else { reason };
     ConfigError { file: path.into(), key, reason }
@@ -233,7 +259,8 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
 
     // [plant]
     let positive = |key: &str, v: f64| if v > 0.0 { Ok(v) } else { Err(err(key, format!("must be > 0, got {v}"))) };
-    let non_negative = |key: &str, v: f64| if v >= 0.0 { Ok(v) } else { Err(err(key, format!("must be >= 0, got {v}"))) };
+    let non_negative =
+        |key: &str, v: f64| if v >= 0.0 { Ok(v) } else { Err(err(key, format!("must be >= 0, got {v}"))) };
     let initial_n = |v: &[f64], n: usize| -> Result<Vec<f64>, ConfigError> {
         if v.len() == n {
             Ok(v.to_vec())
@@ -302,7 +329,9 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
     }
     let compensation = match c.compensation {
         raw::Compensation::Switching => {
-            for (key, v) in [("controller.sigma1", c.sigma1), ("controller.sigma2", c.sigma2), ("controller.beta", c.beta)] {
+            for (key, v) in
+                [("controller.sigma1", c.sigma1), ("controller.sigma2", c.sigma2), ("controller.beta", c.beta)]
+            {
                 if v.is_some() {
                     return Err(err(key, "is only used with compensation = \"smooth\" (Theorem 2)".into()));
                 }
@@ -323,7 +352,9 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
     let w0 = match &c.w0 {
         None => [0.0; WEIGHTS],
         Some(v) if v.len() == WEIGHTS => core::array::from_fn(|i| v[i]),
-        Some(v) => return Err(err("controller.w0", format!("has {} entries, the FCMAC has {WEIGHTS} weights", v.len()))),
+        Some(v) => {
+            return Err(err("controller.w0", format!("has {} entries, the FCMAC has {WEIGHTS} weights", v.len())));
+        }
     };
     let params = AfcmacParams {
         c: c.c,
@@ -355,7 +386,8 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
         }),
     };
     let ctrl = Afcmac::new(&params).map_err(|e| {
-        let key = if e.key == "sample_period" { "run.sample_period".to_string() } else { format!("controller.{}", e.key) };
+        let key =
+            if e.key == "sample_period" { "run.sample_period".to_string() } else { format!("controller.{}", e.key) };
         err(&key, e.reason)
     })?;
     if let Compensation::Smooth { sigma1, sigma2, .. } = compensation {
@@ -386,11 +418,31 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
         raw::Signal::Square { period, low, high, duty } => Signal::Square { period, low, high, duty },
         raw::Signal::Step { at, before, after } => Signal::Step { at, before, after },
         raw::Signal::Piecewise { durations, values } => Signal::Piecewise { durations, values },
-        raw::Signal::Sine { amplitude, frequency, phase, offset } => Signal::Sine { amplitude, frequency, phase, offset },
+        raw::Signal::Sine { amplitude, frequency, phase, offset } => {
+            Signal::Sine { amplitude, frequency, phase, offset }
+        }
     };
     let reference = ReferenceConfig { coefficients: rf.coefficients, gain: rf.gain, initial, signal };
-    ReferenceModel::new(&reference.coefficients, reference.gain, &reference.initial, reference.signal.clone(), run.sample_period)
-        .map_err(|e| err("reference", e))?;
+    ReferenceModel::new(
+        &reference.coefficients,
+        reference.gain,
+        &reference.initial,
+        reference.signal.clone(),
+        run.sample_period,
+    )
+    .map_err(|e| err("reference", e))?;
 
-    Ok(Config { path: path.into(), run, plant, reference, controller: params, warnings })
+    // [[paper]]
+    let mut paper = Vec::new();
+    for (i, p) in file.paper.into_iter().enumerate() {
+        if !METRICS.contains(&p.metric.as_str()) {
+            return Err(err(&format!("paper[{i}].metric"), format!("`{}` is not one of {METRICS:?}", p.metric)));
+        }
+        if !(p.value > 0.0) {
+            return Err(err(&format!("paper[{i}].value"), format!("must be > 0, got {}", p.value)));
+        }
+        paper.push(PaperComparison { figure: p.figure, metric: p.metric, value: p.value, note: p.note });
+    }
+
+    Ok(Config { path: path.into(), run, plant, reference, controller: params, paper, warnings })
 }

@@ -10,6 +10,18 @@ pub struct File {
     pub plant: Plant,
     pub reference: Reference,
     pub controller: Controller,
+    /// What the paper reports for this run, to compare against (documentation, not control).
+    #[serde(default)]
+    pub paper: Vec<PaperResult>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperResult {
+    pub figure: String,
+    pub metric: String,
+    pub value: f64,
+    pub note: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -87,10 +87,20 @@ fn malformed_configs_give_clear_errors() {
     // (what is wrong, the config, the key it must name, a phrase of the reason)
     let cases: Vec<(&str, String, &str, &str)> = vec![
         ("unknown key", with_line("gamma1", "gama1 = 30.0"), "controller.gama1", "unknown field"),
-        ("unknown table key in plant", with_line("model", "model = \"pendulum\"\nmass = 2.0"), "plant.mass", "unknown field"),
+        (
+            "unknown table key in plant",
+            with_line("model", "model = \"pendulum\"\nmass = 2.0"),
+            "plant.mass",
+            "unknown field",
+        ),
         ("missing key", with_line("gamma2", ""), "controller", "missing field `gamma2`"),
         ("c not Hurwitz", with_line("c", "c = [1.0, -2.0]"), "controller.c", "not Hurwitz"),
-        ("Q not positive definite", with_line("q", "q = [[1.0, 2.0], [2.0, 1.0]]"), "controller.q", "not positive definite"),
+        (
+            "Q not positive definite",
+            with_line("q", "q = [[1.0, 2.0], [2.0, 1.0]]"),
+            "controller.q",
+            "not positive definite",
+        ),
         ("Q not symmetric", with_line("q", "q = [[10.0, 1.0], [0.0, 10.0]]"), "controller.q", "not symmetric"),
         ("negative gain", with_line("gamma1", "gamma1 = -30.0"), "controller.gamma1", "> 0"),
         ("beta zero", with_line("beta", "beta = 0.0"), "controller.beta", "> 0"),
@@ -100,17 +110,42 @@ fn malformed_configs_give_clear_errors() {
         ("sigma2 breaks Theorem 2", with_line("sigma2", "sigma2 = 0.8"), "controller.sigma2", "Theorem 2"),
         ("wrong length of d", with_line("d", "d = [1.0, 0.001, 2.0]"), "controller.d", "3 entries"),
         ("wrong length of c", with_line("c", "c = [1.0, 2.0, 3.0]"), "controller.c", "order 2"),
-        ("wrong length of the initial state", with_line("initial_state", "initial_state = [0.0]"), "plant.initial_state", "order is 2"),
+        (
+            "wrong length of the initial state",
+            with_line("initial_state", "initial_state = [0.0]"),
+            "plant.initial_state",
+            "order is 2",
+        ),
         ("NaN", with_line("gamma2", "gamma2 = nan"), "controller.gamma2", "finite"),
         ("infinity in an array", with_line("d", "d = [1.0, inf]"), "controller.d[1]", "finite"),
-        ("sample period does not fit the run", with_line("sample_period", "sample_period = 0.0007"), "run.sample_period", "does not fit"),
+        (
+            "sample period does not fit the run",
+            with_line("sample_period", "sample_period = 0.0007"),
+            "run.sample_period",
+            "does not fit",
+        ),
         ("sample period zero", with_line("sample_period", "sample_period = 0.0"), "run.sample_period", "> 0"),
-        ("sigma with switching", with_line("compensation", "compensation = \"switching\""), "controller.sigma1", "only used"),
-        ("unknown compensation", with_line("compensation", "compensation = \"magic\""), "controller.compensation", "unknown variant"),
+        (
+            "sigma with switching",
+            with_line("compensation", "compensation = \"switching\""),
+            "controller.sigma1",
+            "only used",
+        ),
+        (
+            "unknown compensation",
+            with_line("compensation", "compensation = \"magic\""),
+            "controller.compensation",
+            "unknown variant",
+        ),
         ("bad square wave period", with_line("period", "period = -32.0"), "reference", "period"),
         ("not TOML", "[run\nduration = 1".to_string(), "", "line 1"),
         ("a string for a number", with_line("gamma1", "gamma1 = \"thirty\""), "controller.gamma1", "invalid type"),
-        ("breakaway below Coulomb", with_line("model", "model = \"pendulum\"\ntau_s = 0.01"), "plant.tau_s", "below the Coulomb"),
+        (
+            "breakaway below Coulomb",
+            with_line("model", "model = \"pendulum\"\ntau_s = 0.01"),
+            "plant.tau_s",
+            "below the Coulomb",
+        ),
     ];
     for (what, text, key, phrase) in cases {
         let e = error_of(&text);

@@ -107,7 +107,7 @@ impl Simulation {
         while !self.done() {
             let r = self.step();
             sink(&r);
-            if self.k % every == 0 {
+            if self.k.is_multiple_of(every) {
                 progress(self.k, self.steps);
             }
         }

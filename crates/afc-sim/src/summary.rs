@@ -29,6 +29,23 @@ pub struct Summary {
     pub tail_start_s: f64,
 }
 
+impl Summary {
+    /// The figure named by a key of [`afc_config::METRICS`].
+    pub fn metric(&self, name: &str) -> Option<f64> {
+        Some(match name {
+            "max_abs_e" => self.max_abs_e,
+            "max_abs_e_after_transient" => self.max_abs_e_after_transient,
+            "max_abs_e_tail" => self.max_abs_e_tail,
+            "final_abs_e" => self.final_abs_e,
+            "max_abs_u" => self.max_abs_u,
+            "chattering_tv_per_s" => self.chattering_tv_per_s,
+            "final_d_hat" => self.final_d_hat,
+            "w_hat_norm" => self.w_hat_norm,
+            _ => return None,
+        })
+    }
+}
+
 /// Accumulates a [`Summary`] sample by sample in constant memory (no allocation).
 #[derive(Clone, Debug)]
 pub struct SummaryBuilder {
@@ -112,6 +129,16 @@ impl SummaryBuilder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_comparable_metric_is_a_summary_key() {
+        let s = SummaryBuilder::new(1, 1.0, 0).finish(0.0);
+        let json = serde_json::to_value(s).unwrap();
+        for m in afc_config::METRICS {
+            assert!(s.metric(m).is_some(), "{m}");
+            assert!(json.get(m).is_some(), "{m} is not in the JSON summary");
+        }
+    }
 
     #[test]
     fn windows_and_total_variation() {

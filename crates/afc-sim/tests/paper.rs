@@ -36,13 +36,23 @@ fn within_factor_2(what: &str, ours: f64, paper: f64) {
     assert!((0.5..=2.0).contains(&ratio), "{what}: ours {ours:.6} vs paper {paper} (ratio {ratio:.3})");
 }
 
+/// The `[[paper]]` entries of a config, each checked against the named figure of ours.
+fn check_paper_entries(name: &str, s: &Summary) -> usize {
+    let cfg = load(name);
+    for p in &cfg.paper {
+        within_factor_2(&format!("{name} {} {}", p.figure, p.metric), s.metric(&p.metric).unwrap(), p.value);
+    }
+    cfg.paper.len()
+}
+
 #[test]
 fn example_1_residual_sets_and_their_ordering() {
-    // Figure set against the paper's residual set: max |e| after the first reference switch.
+    // Figure set against the paper's residual set (configs' [[paper]] entries): max |e| after
+    // the first reference switch, within a factor of 2 of 0.0096 and 0.0037.
     let coarse = summary("ex1-pendulum-thm2");
     let fine = summary("ex1-pendulum-thm2-fine");
-    within_factor_2("(69)+(71), Fig. 5d", coarse.max_abs_e_after_transient, 0.0096);
-    within_factor_2("(69)+(72), Fig. 5h", fine.max_abs_e_after_transient, 0.0037);
+    assert_eq!(check_paper_entries("ex1-pendulum-thm2", &coarse), 1);
+    assert_eq!(check_paper_entries("ex1-pendulum-thm2-fine", &fine), 1);
     assert!(fine.max_abs_e_after_transient < coarse.max_abs_e_after_transient, "(72) must be below (71)");
 }
 
@@ -79,19 +89,18 @@ fn example_2_stays_within_the_papers_plot_ranges() {
     // +-0.1 rad and the control within +-20. Ours: max |e| over the run (the initial error of
     // 0.1 included) and max |u| (set by D_hat(0) = 30 at the first sample).
     let s = summary("ex2-robot-thm2");
-    within_factor_2("Fig. 7b, max |e|", s.max_abs_e, 0.1);
-    within_factor_2("Fig. 7c, max |u|", s.max_abs_u, 20.0);
+    assert_eq!(check_paper_entries("ex2-robot-thm2", &s), 2);
     assert!(s.max_abs_e_after_transient < 0.1);
 }
 
 #[test]
 fn example_3_residual_sets_and_the_tenfold_reduction() {
-    // Figure set against the paper's residual set: |e| at the end of the run (the steady error
-    // on the last reference plateau).
+    // Figure set against the paper's residual set (configs' [[paper]] entries): |e| at the end
+    // of the run (the steady error on the last reference plateau), against 0.0036 and 0.00036.
     let coarse = summary("ex3-third-order-thm2");
     let fine = summary("ex3-third-order-thm2-fine");
-    within_factor_2("(82), Fig. 8b", coarse.final_abs_e, 0.0036);
-    within_factor_2("(83), Fig. 8d", fine.final_abs_e, 0.00036);
+    assert_eq!(check_paper_entries("ex3-third-order-thm2", &coarse), 1);
+    assert_eq!(check_paper_entries("ex3-third-order-thm2-fine", &fine), 1);
     // "About a tenth": within a factor of 2 of one tenth.
     let ratio = fine.final_abs_e / coarse.final_abs_e;
     assert!((0.05..=0.2).contains(&ratio), "(83)/(82) = {ratio}");

@@ -3,6 +3,7 @@
 
 mod check;
 mod progress;
+mod reproduce;
 mod sim;
 
 use std::path::PathBuf;
@@ -29,12 +30,23 @@ enum Command {
     /// and plots.
     Sim {
         config: PathBuf,
-        /// Output directory [default: out/<config name>].
+        /// Output directory [default: `out/CONFIG-NAME`].
         #[arg(long)]
         out: Option<PathBuf>,
         /// Print the summary as JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// Skip the PNG plots.
+        #[arg(long)]
+        no_plots: bool,
+    },
+    /// Reproduce the paper: run its setups (configs/ex*.toml unless configs are named), write
+    /// each run's files and print the table of the paper's numbers against ours.
+    Reproduce {
+        configs: Vec<PathBuf>,
+        /// Output directory, one subdirectory per run.
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
         /// Skip the PNG plots.
         #[arg(long)]
         no_plots: bool,
@@ -46,6 +58,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Check { config } => check::run(&config),
         Command::Sim { config, out, json, no_plots } => sim::run(&config, out, json, !no_plots),
+        Command::Reproduce { configs, out, no_plots } => reproduce::run(configs, &out, !no_plots),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -25,7 +25,8 @@ impl Progress {
             return;
         }
         let now = Instant::now();
-        if now.duration_since(self.start) < Duration::from_millis(500) || now.duration_since(self.last) < Duration::from_millis(100)
+        if now.duration_since(self.start) < Duration::from_millis(500)
+            || now.duration_since(self.last) < Duration::from_millis(100)
         {
             return;
         }

@@ -20,26 +20,29 @@ pub fn run(path: &Path, out: Option<PathBuf>, json: bool, plots: bool) -> Result
         eprintln!("afc: warning: {}: {w}", cfg.path.display());
     }
     let dir = out.unwrap_or_else(|| PathBuf::from("out").join(cfg.name()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-
-    let (records, summary) = simulate(&cfg);
-
-    write_trajectory(&dir.join("trajectory.csv"), &records)?;
-    let mut doc = serde_json::to_value(summary)?;
-    doc["config"] = serde_json::Value::String(cfg.path.display().to_string());
-    let text = serde_json::to_string_pretty(&doc)?;
-    std::fs::write(dir.join("summary.json"), format!("{text}\n")).context("writing summary.json")?;
-    if plots {
-        if let Err(e) = draw(&dir, &cfg, &records) {
-            eprintln!("afc: warning: plots not written: {e}");
-        }
-    }
+    let (summary, text) = simulate_and_write(&cfg, &dir, plots)?;
     if json {
         println!("{text}");
     } else {
         print_summary(&cfg, &summary, &dir);
     }
     Ok(())
+}
+
+/// Runs `cfg` and writes trajectory.csv, summary.json and (if `plots`) the PNGs into `dir`.
+/// Returns the summary and its JSON text.
+pub fn simulate_and_write(cfg: &Config, dir: &Path, plots: bool) -> Result<(Summary, String)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (records, summary) = simulate(cfg);
+    write_trajectory(&dir.join("trajectory.csv"), &records)?;
+    let mut doc = serde_json::to_value(summary)?;
+    doc["config"] = serde_json::Value::String(cfg.path.display().to_string());
+    let text = serde_json::to_string_pretty(&doc)?;
+    std::fs::write(dir.join("summary.json"), format!("{text}\n")).context("writing summary.json")?;
+    if plots && let Err(e) = draw(dir, cfg, &records) {
+        eprintln!("afc: warning: plots not written: {e}");
+    }
+    Ok((summary, text))
 }
 
 /// Runs the whole closed loop, keeping every sample. `wall_s` covers the loop alone.
@@ -111,7 +114,12 @@ fn draw(dir: &Path, cfg: &Config, records: &[Record]) -> Result<()> {
         1000,
         450,
         1,
-        &[panel(format!("{name}: tracking error e = y - yd"), "e", vec![Series { label: "e", x: &t, y: &e, color: COLORS[0] }], true)],
+        &[panel(
+            format!("{name}: tracking error e = y - yd"),
+            "e",
+            vec![Series { label: "e", x: &t, y: &e, color: COLORS[0] }],
+            true,
+        )],
     )?;
     afc_plot::draw_panels(
         &dir.join("control.png"),
@@ -119,9 +127,24 @@ fn draw(dir: &Path, cfg: &Config, records: &[Record]) -> Result<()> {
         900,
         1,
         &[
-            panel(format!("{name}: control input u = u_FCMAC + u_r"), "u", vec![Series { label: "u", x: &t, y: &u, color: COLORS[0] }], true),
-            panel("u_FCMAC".into(), "u_FCMAC", vec![Series { label: "u_FCMAC", x: &t, y: &uf, color: COLORS[2] }], true),
-            panel("u_r (compensation)".into(), "u_r", vec![Series { label: "u_r", x: &t, y: &ur, color: COLORS[3] }], true),
+            panel(
+                format!("{name}: control input u = u_FCMAC + u_r"),
+                "u",
+                vec![Series { label: "u", x: &t, y: &u, color: COLORS[0] }],
+                true,
+            ),
+            panel(
+                "u_FCMAC".into(),
+                "u_FCMAC",
+                vec![Series { label: "u_FCMAC", x: &t, y: &uf, color: COLORS[2] }],
+                true,
+            ),
+            panel(
+                "u_r (compensation)".into(),
+                "u_r",
+                vec![Series { label: "u_r", x: &t, y: &ur, color: COLORS[3] }],
+                true,
+            ),
         ],
     )?;
     afc_plot::draw_panels(
@@ -129,13 +152,20 @@ fn draw(dir: &Path, cfg: &Config, records: &[Record]) -> Result<()> {
         1000,
         450,
         1,
-        &[panel(format!("{name}: approximation error bound D_hat"), "D_hat", vec![Series { label: "D_hat", x: &t, y: &dh, color: COLORS[4] }], false)],
+        &[panel(
+            format!("{name}: approximation error bound D_hat"),
+            "D_hat",
+            vec![Series { label: "D_hat", x: &t, y: &dh, color: COLORS[4] }],
+            false,
+        )],
     )?;
     let weights: Vec<Vec<f64>> = (0..WEIGHTS).map(|j| records.iter().map(|r| r.w[j]).collect()).collect();
     let panels: Vec<Panel> = weights
         .iter()
         .enumerate()
-        .map(|(j, w)| panel(format!("w_hat {}", j + 1), "", vec![Series { label: "w", x: &t, y: w, color: COLORS[0] }], true))
+        .map(|(j, w)| {
+            panel(format!("w_hat {}", j + 1), "", vec![Series { label: "w", x: &t, y: w, color: COLORS[0] }], true)
+        })
         .collect();
     afc_plot::draw_panels(&dir.join("weights.png"), 1200, 800, 4, &panels)?;
     Ok(())

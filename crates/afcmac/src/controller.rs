@@ -189,7 +189,11 @@ impl Afcmac {
         })?;
         let n = design.order;
         let positive = |key: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(param(key, format!("must be a finite number > 0, got {v}"))) }
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(param(key, format!("must be a finite number > 0, got {v}")))
+            }
         };
         if p.d.len() != n {
             return Err(param("d", format!("has {} entries but the order (length of c) is {n}", p.d.len())));
@@ -391,18 +395,7 @@ impl Afcmac {
         }
         self.prev = next_prev;
 
-        let out = StepOutput {
-            u,
-            u_fcmac,
-            u_r,
-            d_hat,
-            w_norm,
-            e: ey[0],
-            e_s,
-            s1,
-            s2,
-            flags: out_flags,
-        };
+        let out = StepOutput { u, u_fcmac, u_r, d_hat, w_norm, e: ey[0], e_s, s1, s2, flags: out_flags };
         let state_ok = self.d_hat.is_finite() && self.w.iter().sum::<f64>().is_finite();
         if !(state_ok && u.is_finite() && e_s.is_finite() && s2.is_finite()) {
             self.reset();

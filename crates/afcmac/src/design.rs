@@ -124,7 +124,15 @@ impl Design {
 /// The companion matrix `F` of eq. (21): ones on the superdiagonal, last row `-c^T`.
 pub fn companion(c: &[f64]) -> DMatrix<f64> {
     let n = c.len();
-    DMatrix::from_fn(n, n, |i, j| if i + 1 == n { -c[j] } else if j == i + 1 { 1.0 } else { 0.0 })
+    DMatrix::from_fn(n, n, |i, j| {
+        if i + 1 == n {
+            -c[j]
+        } else if j == i + 1 {
+            1.0
+        } else {
+            0.0
+        }
+    })
 }
 
 /// Solves `P F + F^T P = -Q` through its Kronecker form `(I (x) F^T + F^T (x) I) vec P = -vec Q`,

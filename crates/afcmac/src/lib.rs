@@ -8,7 +8,7 @@
 //!   the Hurwitz and positive-definiteness checks and Theorem 2's condition on sigma.
 //! - [`controller`]: [`Afcmac`], the discrete-time controller with switching (Theorem 1) or
 //!   smooth (Theorem 2) compensation, an optional output limit and anti-windup.
-//! - [`reference`]: the linear reference model that produces `yd` and its derivatives.
+//! - [`reference`](mod@reference): the linear reference model that produces `yd` and its derivatives.
 //!
 //! Architecture invariant: nothing in this crate does I/O or reads a clock, and after
 //! construction no method allocates or panics. Construction (which may allocate and may fail)

@@ -14,13 +14,32 @@ use crate::MAX_ORDER;
 /// The reference input `r(t)`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Signal {
-    Constant { value: f64 },
+    Constant {
+        value: f64,
+    },
     /// A periodic rectangular wave: `high` for the first `duty` of each period, then `low`.
-    Square { period: f64, low: f64, high: f64, duty: f64 },
-    Step { at: f64, before: f64, after: f64 },
+    Square {
+        period: f64,
+        low: f64,
+        high: f64,
+        duty: f64,
+    },
+    Step {
+        at: f64,
+        before: f64,
+        after: f64,
+    },
     /// `values[i]` for `durations[i]` seconds each, in turn; the last value holds after that.
-    Piecewise { durations: Vec<f64>, values: Vec<f64> },
-    Sine { amplitude: f64, frequency: f64, phase: f64, offset: f64 },
+    Piecewise {
+        durations: Vec<f64>,
+        values: Vec<f64>,
+    },
+    Sine {
+        amplitude: f64,
+        frequency: f64,
+        phase: f64,
+        offset: f64,
+    },
 }
 
 impl Signal {

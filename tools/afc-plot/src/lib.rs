@@ -15,9 +15,7 @@ use plotters::prelude::*;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
-    #[error(
-        "no TrueType font found for plot text (install fonts-dejavu-core, or point AFC_PLOT_FONT at a .ttf file)"
-    )]
+    #[error("no TrueType font found for plot text (install fonts-dejavu-core, or point AFC_PLOT_FONT at a .ttf file)")]
     NoFont,
     #[error("drawing {path}: {reason}")]
     Draw { path: PathBuf, reason: String },
@@ -139,6 +137,8 @@ fn draw_panel(
         .map_err(|e| draw_err(path, e))?;
     chart
         .configure_mesh()
+        .x_labels(if small { 4 } else { 10 })
+        .y_labels(if small { 6 } else { 10 })
         .x_desc(panel.x_label)
         .y_desc(panel.y_label)
         .label_style(("sans-serif", if small { 10 } else { 14 }))
@@ -146,15 +146,11 @@ fn draw_panel(
         .draw()
         .map_err(|e| draw_err(path, e))?;
     if panel.zero_line && y0 < 0.0 && y1 > 0.0 {
-        chart
-            .draw_series(LineSeries::new([(x0, 0.0), (x1, 0.0)], BLACK.mix(0.5)))
-            .map_err(|e| draw_err(path, e))?;
+        chart.draw_series(LineSeries::new([(x0, 0.0), (x1, 0.0)], BLACK.mix(0.5))).map_err(|e| draw_err(path, e))?;
     }
     let labelled = panel.series.len() > 1;
     for (s, pts) in envelopes {
-        let drawn = chart
-            .draw_series(LineSeries::new(pts.into_iter(), s.color.stroke_width(1)))
-            .map_err(|e| draw_err(path, e))?;
+        let drawn = chart.draw_series(LineSeries::new(pts, s.color.stroke_width(1))).map_err(|e| draw_err(path, e))?;
         if labelled {
             drawn.label(s.label).legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], s.color));
         }

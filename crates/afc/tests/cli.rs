@@ -1,0 +1,117 @@
+//! The `afc` binary as a user runs it: `check` prints the paper's P, `sim --json` prints the
+//! summary and writes the files, bad configs fail with the file and key named.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn afc() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_afc"))
+}
+
+fn config(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(format!("{name}.toml"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn check_prints_the_papers_p_for_each_example() {
+    let cases = [
+        ("ex1-pendulum-thm2", vec!["15.0000    5.0000", "5.0000    5.0000"], "0.5858"),
+        ("ex2-robot-thm2", vec!["30.0000    5.0000", "5.0000    1.0000"], "0.0353"),
+        (
+            "ex3-third-order-thm2",
+            vec!["23.0000   21.0000    5.0000", "21.0000   46.0000   13.0000", "5.0000   13.0000    6.0000"],
+            "0.1617",
+        ),
+    ];
+    for (name, rows, ratio) in cases {
+        let out = afc().arg("check").arg(config(name)).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let text = String::from_utf8(out.stdout).unwrap();
+        let p_block: String =
+            text.lines().skip_while(|l| !l.contains("P =")).take(rows.len()).collect::<Vec<_>>().join("\n");
+        for r in rows {
+            assert!(p_block.contains(r), "{name}: P row `{r}` not in:\n{p_block}");
+        }
+        assert!(text.contains(&format!("lambda_min(Q)/lambda_max(P) = {ratio}")), "{text}");
+        assert!(text.contains("holds"), "{text}");
+    }
+}
+
+#[test]
+fn sim_json_prints_the_summary_and_writes_every_file() {
+    let dir = scratch("sim-ex1");
+    let out = afc().args(["sim", "--json", "--out"]).arg(&dir).arg(config("ex1-pendulum-thm2")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is the JSON summary");
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(printed, saved);
+    for key in [
+        "max_abs_e_after_transient",
+        "max_abs_e_tail",
+        "final_abs_e",
+        "max_abs_u",
+        "chattering_tv_per_s",
+        "final_d_hat",
+        "w_hat_norm",
+        "steps",
+        "wall_s",
+    ] {
+        assert!(printed.get(key).is_some_and(|v| v.is_number()), "{key} missing in {printed}");
+    }
+    assert_eq!(printed["steps"], 60000);
+    let csv = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header = lines.next().unwrap();
+    assert!(header.starts_with("t,y,yd,e,u,"), "{header}");
+    assert!(header.contains("u_fcmac,u_r,d_hat,w_hat_norm") && header.ends_with(",w12"), "{header}");
+    assert_eq!(lines.count(), 60000);
+    if afc_plot_font_available() {
+        for png in ["response", "error", "control", "d_hat", "weights"] {
+            let bytes = std::fs::read(dir.join(format!("{png}.png"))).unwrap_or_else(|e| panic!("{png}.png: {e}"));
+            assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}.png is not a PNG");
+        }
+    } else {
+        eprintln!("no TrueType font on this machine: PNG checks skipped (install fonts-dejavu-core)");
+    }
+}
+
+fn afc_plot_font_available() -> bool {
+    std::env::var_os("AFC_PLOT_FONT").is_some() || Path::new("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf").exists()
+}
+
+#[test]
+fn every_config_simulates_with_json() {
+    let dir = scratch("sim-all");
+    for entry in std::fs::read_dir(config("x").parent().unwrap()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        let out = afc().args(["sim", "--json", "--no-plots", "--out"]).arg(&dir).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+        let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(s["max_abs_e_tail"].as_f64().unwrap().is_finite(), "{}", path.display());
+    }
+}
+
+#[test]
+fn a_broken_config_fails_naming_file_and_key() {
+    let dir = scratch("broken");
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(config("ex1-pendulum-thm2")).unwrap().replace("beta = 1.0", "beta = -1.0");
+    let path = dir.join("broken.toml");
+    std::fs::write(&path, text).unwrap();
+    for cmd in ["check", "sim"] {
+        let out = afc().arg(cmd).arg(&path).output().unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("broken.toml: controller.beta: must be a finite number > 0"), "{err}");
+    }
+}
