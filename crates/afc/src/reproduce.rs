@@ -79,10 +79,13 @@ pub fn run(configs: Vec<PathBuf>, out: &Path, plots: bool) -> Result<()> {
     Ok(())
 }
 
-/// Four significant digits.
+/// Four significant digits (scientific below 0.001).
 fn sig(v: f64) -> String {
     if v == 0.0 || !v.is_finite() {
         return format!("{v}");
+    }
+    if v.abs() < 1e-3 {
+        return format!("{v:.3e}");
     }
     let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
     format!("{v:.digits$}")
