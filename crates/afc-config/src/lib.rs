@@ -87,6 +87,18 @@ pub struct ReferenceConfig {
     pub signal: Signal,
 }
 
+/// The paper's runs, one shipped config each (configs/NAME.toml).
+pub const PAPER_RUNS: &[&str] = &[
+    "ex1-pendulum-thm1",
+    "ex1-pendulum-thm2",
+    "ex1-pendulum-thm2-fine",
+    "ex1-pendulum-fig6-thm1",
+    "ex1-pendulum-fig6-thm2",
+    "ex2-robot-thm2",
+    "ex3-third-order-thm2",
+    "ex3-third-order-thm2-fine",
+];
+
 /// The summary figures a `[[paper]]` entry can be set against (the keys of `afc sim`'s summary).
 pub const METRICS: &[&str] = &[
     "max_abs_e",

@@ -36,16 +36,7 @@ fn every_shipped_config_validates_without_warnings() {
 
 #[test]
 fn the_papers_runs_are_all_there() {
-    for name in [
-        "ex1-pendulum-thm1",
-        "ex1-pendulum-thm2",
-        "ex1-pendulum-thm2-fine",
-        "ex1-pendulum-fig6-thm1",
-        "ex1-pendulum-fig6-thm2",
-        "ex2-robot-thm2",
-        "ex3-third-order-thm2",
-        "ex3-third-order-thm2-fine",
-    ] {
+    for name in afc_config::PAPER_RUNS {
         let p = configs_dir().join(format!("{name}.toml"));
         assert!(p.exists(), "{} is missing", p.display());
     }

@@ -106,16 +106,7 @@ fn main() {
         }
     }
     if wanted("sim") {
-        for name in [
-            "ex1-pendulum-thm1",
-            "ex1-pendulum-thm2",
-            "ex1-pendulum-thm2-fine",
-            "ex1-pendulum-fig6-thm1",
-            "ex1-pendulum-fig6-thm2",
-            "ex2-robot-thm2",
-            "ex3-third-order-thm2",
-            "ex3-third-order-thm2-fine",
-        ] {
+        for name in afc_config::PAPER_RUNS {
             let cfg = load(name);
             let mut v = Vec::new();
             for _ in 0..15 {
