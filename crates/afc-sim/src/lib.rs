@@ -12,7 +12,7 @@ pub use summary::{Summary, SummaryBuilder};
 
 use afc_config::Config;
 use afcmac::{Afcmac, ReferenceModel, StepOutput, WEIGHTS};
-use plant::{Plant, PlantModel};
+use plant::{DelayLine, Plant, PlantModel};
 
 /// One sample of a run.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -27,28 +27,6 @@ pub struct Record {
     pub u_applied: f64,
     /// `w_hat` after this sample's update.
     pub w: [f64; WEIGHTS],
-}
-
-/// A fixed-capacity FIFO of commands: what is pushed at sample `k` comes out at `k + delay`.
-/// Until then the plant receives zero.
-#[derive(Clone, Debug)]
-pub struct DelayLine {
-    buf: Vec<f64>,
-    head: usize,
-}
-
-impl DelayLine {
-    pub fn new(delay: u32) -> Self {
-        DelayLine { buf: vec![0.0; delay as usize + 1], head: 0 }
-    }
-    /// Pushes this sample's command and returns the one to apply now.
-    pub fn push(&mut self, u: f64) -> f64 {
-        let len = self.buf.len();
-        self.buf[self.head] = u;
-        let out = self.buf[(self.head + 1) % len];
-        self.head = (self.head + 1) % len;
-        out
-    }
 }
 
 /// One closed-loop run.

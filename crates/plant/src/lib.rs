@@ -35,6 +35,28 @@ pub fn square(t: f64, period: f64, magnitude: f64) -> f64 {
     if (t / period).rem_euclid(1.0) < 0.5 { magnitude } else { -magnitude }
 }
 
+/// A transport delay of whole samples (a CiA 402 drive applies a command one SYNC later).
+/// What is pushed at sample `k` comes out at `k + delay`; until then zero comes out.
+#[derive(Clone, Debug)]
+pub struct DelayLine {
+    buf: Vec<f64>,
+    head: usize,
+}
+
+impl DelayLine {
+    pub fn new(delay: u32) -> Self {
+        DelayLine { buf: vec![0.0; delay as usize + 1], head: 0 }
+    }
+    /// Pushes this sample's command and returns the one to apply now.
+    pub fn push(&mut self, u: f64) -> f64 {
+        let len = self.buf.len();
+        self.buf[self.head] = u;
+        let out = self.buf[(self.head + 1) % len];
+        self.head = (self.head + 1) % len;
+        out
+    }
+}
+
 /// The plants the configuration can name, behind one type for static dispatch.
 #[derive(Clone, Debug)]
 pub enum PlantModel {

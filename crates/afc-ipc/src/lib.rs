@@ -1,0 +1,396 @@
+//! The wire protocol between the HAL, controller and logger processes.
+//!
+//! Payloads are `#[repr(C)]`, `Copy`, fixed-size and heap-free, and carry [`PROTOCOL_VERSION`];
+//! a receiver drops samples of another version. Services are named
+//! `afc/<deployment>/<service>` and every node of a deployment uses an iceoryx2 configuration
+//! built here, with the file prefix `afc_<deployment>_`, so two deployments on one host never
+//! cross, and no iceoryx2 configuration file on the host (working directory, user directory,
+//! /etc/iceoryx2) can change the stack's behaviour.
+//!
+//! Every side opens a service with the same definition ([`ServiceSettings`]), as iceoryx2
+//! requires of processes that may start in any order.
+
+use iceoryx2::config::Config;
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
+
+/// Bumped on every change of a payload's layout or meaning.
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Capacity of the state vector (the controller supports orders up to this).
+pub const MAX_STATE: usize = 8;
+
+/// Bits of [`StateSample::hal_flags`] and [`HalStatus::hal_flags`].
+pub mod hal_flags {
+    /// The HAL runs a simulated plant.
+    pub const SIMULATED: u32 = 1 << 0;
+    /// Lockstep: the HAL waits for each command instead of a wall-clock period.
+    pub const LOCKSTEP: u32 = 1 << 1;
+    /// The safe reaction is active: commands are not applied.
+    pub const SAFE_REACTION: u32 = 1 << 2;
+    /// This cycle's command missed its deadline; the last command was held.
+    pub const COMMAND_HELD: u32 = 1 << 3;
+    /// The measurement of this cycle was invalid (NaN, infinite or out of range).
+    pub const MEASUREMENT_INVALID: u32 = 1 << 4;
+    /// The logger's node is dead or absent.
+    pub const LOGGER_DEAD: u32 = 1 << 5;
+    /// The controller's node is dead or absent.
+    pub const CONTROLLER_DEAD: u32 = 1 << 6;
+    /// The safe reaction waits for an explicit re-arm (resume = "rearm").
+    pub const AWAITING_REARM: u32 = 1 << 7;
+}
+
+/// The measured state, published by the HAL once per cycle.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::StateSample")]
+#[repr(C)]
+pub struct StateSample {
+    pub version: u32,
+    pub hal_flags: u32,
+    /// The cycle; its sample time is `seq * period`.
+    pub seq: u64,
+    /// CLOCK_MONOTONIC when the state was read, in ns.
+    pub t_mono_ns: u64,
+    pub order: u32,
+    pub _reserved: u32,
+    /// `[y, y', ..., y^(n-1)]`; entries past `order` are zero.
+    pub x: [f64; MAX_STATE],
+}
+
+impl Default for StateSample {
+    fn default() -> Self {
+        StateSample {
+            version: PROTOCOL_VERSION,
+            hal_flags: 0,
+            seq: 0,
+            t_mono_ns: 0,
+            order: 0,
+            _reserved: 0,
+            x: [0.0; MAX_STATE],
+        }
+    }
+}
+
+/// The controller's answer to one state sample, with its internals.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::CommandSample")]
+#[repr(C)]
+pub struct CommandSample {
+    pub version: u32,
+    /// The controller's flags (`afcmac::flags`).
+    pub flags: u32,
+    /// The state sample this command answers.
+    pub seq: u64,
+    pub u: f64,
+    pub u_fcmac: f64,
+    pub u_r: f64,
+    pub d_hat: f64,
+    pub e: f64,
+    pub e_s: f64,
+    pub s1: f64,
+    pub s2: f64,
+    pub yd: f64,
+    pub w_norm: f64,
+    /// Time spent in the control step (reference and AFCMAC), ns.
+    pub compute_ns: u64,
+    /// CLOCK_MONOTONIC when the command was published, ns.
+    pub t_mono_ns: u64,
+}
+
+impl Default for CommandSample {
+    fn default() -> Self {
+        CommandSample {
+            version: PROTOCOL_VERSION,
+            flags: 0,
+            seq: 0,
+            u: 0.0,
+            u_fcmac: 0.0,
+            u_r: 0.0,
+            d_hat: 0.0,
+            e: 0.0,
+            e_s: 0.0,
+            s1: 0.0,
+            s2: 0.0,
+            yd: 0.0,
+            w_norm: 0.0,
+            compute_ns: 0,
+            t_mono_ns: 0,
+        }
+    }
+}
+
+/// What the HAL did in one cycle: its own complete record, for the logger.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::HalStatus")]
+#[repr(C)]
+pub struct HalStatus {
+    pub version: u32,
+    pub hal_flags: u32,
+    pub seq: u64,
+    /// The input applied to the plant over this cycle.
+    pub applied_u: f64,
+    /// The sequence number of the command applied (or held).
+    pub command_seq: u64,
+    pub misses_total: u64,
+    pub consecutive_misses: u32,
+    pub faults: u32,
+    /// Wake-up latency of this cycle, ns (0 in lockstep).
+    pub wakeup_ns: u64,
+    /// State published to command received, ns (0 on a miss).
+    pub ipc_ns: u64,
+}
+
+impl Default for HalStatus {
+    fn default() -> Self {
+        HalStatus {
+            version: PROTOCOL_VERSION,
+            hal_flags: 0,
+            seq: 0,
+            applied_u: 0.0,
+            command_seq: 0,
+            misses_total: 0,
+            consecutive_misses: 0,
+            faults: 0,
+            wakeup_ns: 0,
+            ipc_ns: 0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("deployment name `{0}` must be 1-32 characters of [A-Za-z0-9_-]")]
+    BadDeploymentName(String),
+    #[error("iceoryx2: {what}: {detail}")]
+    Iceoryx { what: String, detail: String },
+}
+
+fn ioerr(what: impl Into<String>, e: impl core::fmt::Debug) -> IpcError {
+    IpcError::Iceoryx { what: what.into(), detail: format!("{e:?}") }
+}
+
+/// Checks a deployment name (it becomes part of file and service names).
+pub fn check_deployment_name(name: &str) -> Result<(), IpcError> {
+    if name.is_empty() || name.len() > 32 || !name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        return Err(IpcError::BadDeploymentName(name.into()));
+    }
+    Ok(())
+}
+
+/// The iceoryx2 configuration of a deployment: iceoryx2's compiled-in defaults (no config file
+/// is read) with the file prefix `afc_<deployment>_`.
+pub fn iceoryx_config(deployment: &str) -> Result<Config, IpcError> {
+    check_deployment_name(deployment)?;
+    let mut cfg = Config::default();
+    let prefix = format!("afc_{deployment}_");
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| ioerr("file prefix", e))?;
+    Ok(cfg)
+}
+
+/// A node of a deployment. iceoryx2's own signal handling is off: the roles install theirs.
+pub fn node(deployment: &str, role: &str) -> Result<Node<ipc::Service>, IpcError> {
+    let cfg = iceoryx_config(deployment)?;
+    let name: NodeName = format!("afc-{role}").as_str().try_into().map_err(|e| ioerr("node name", e))?;
+    NodeBuilder::new()
+        .config(&cfg)
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| ioerr(format!("creating node afc-{role}"), e))
+}
+
+/// The definition every side uses for the deployment's services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceSettings {
+    /// The largest subscriber buffer (the logger's), in samples.
+    pub max_buffer: usize,
+}
+
+impl Default for ServiceSettings {
+    fn default() -> Self {
+        ServiceSettings { max_buffer: 16384 }
+    }
+}
+
+/// The services of a deployment.
+pub struct Services {
+    pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
+    pub command: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
+    pub status: ps_factory::PortFactory<ipc::Service, HalStatus, ()>,
+    /// Notified by the HAL after each state sample (for event-driven controllers).
+    pub state_event: event_factory::PortFactory<ipc::Service>,
+}
+
+impl core::fmt::Debug for Services {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("Services")
+    }
+}
+
+/// `afc/<deployment>/<what>`.
+pub fn service_name(deployment: &str, what: &str) -> String {
+    format!("afc/{deployment}/{what}")
+}
+
+fn pubsub<T: core::fmt::Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    deployment: &str,
+    what: &str,
+    s: ServiceSettings,
+) -> Result<ps_factory::PortFactory<ipc::Service, T, ()>, IpcError> {
+    let name = service_name(deployment, what);
+    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
+    node.service_builder(&sname)
+        .publish_subscribe::<T>()
+        // Never block a publisher: a slow or dead subscriber loses its oldest samples instead.
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(s.max_buffer)
+        .history_size(0)
+        .max_publishers(4)
+        .max_subscribers(8)
+        .max_nodes(16)
+        .open_or_create()
+        .map_err(|e| ioerr(format!("opening service {name}"), e))
+}
+
+/// Opens (or creates) all services of a deployment.
+pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSettings) -> Result<Services, IpcError> {
+    let ev_name = service_name(deployment, "state_event");
+    let ev: ServiceName = ev_name.as_str().try_into().map_err(|e| ioerr("service name", e))?;
+    let state_event = node
+        .service_builder(&ev)
+        .event()
+        .max_notifiers(4)
+        .max_listeners(4)
+        .max_nodes(16)
+        .open_or_create()
+        .map_err(|e| ioerr(format!("opening service {ev_name}"), e))?;
+    Ok(Services {
+        state: pubsub(node, deployment, "state", s)?,
+        command: pubsub(node, deployment, "command", s)?,
+        status: pubsub(node, deployment, "hal_status", s)?,
+        state_event,
+    })
+}
+
+/// The names of the nodes of a deployment that are alive and dead right now. Costs a directory
+/// scan (about 0.25 ms): never call it on a real-time thread.
+pub fn list_nodes(deployment: &str) -> Result<(Vec<String>, Vec<String>), IpcError> {
+    let cfg = iceoryx_config(deployment)?;
+    let (mut alive, mut dead) = (Vec::new(), Vec::new());
+    Node::<ipc::Service>::list(&cfg, |state| {
+        match &state {
+            NodeState::Alive(v) => {
+                alive.push(v.details().as_ref().map(|d| d.name().to_string()).unwrap_or_default());
+            }
+            NodeState::Dead(v) => {
+                dead.push(v.details().as_ref().map(|d| d.name().to_string()).unwrap_or_default());
+            }
+            _ => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ioerr("listing nodes", e))?;
+    Ok((alive, dead))
+}
+
+/// Removes the resources of dead nodes of a deployment (after a kill -9). Returns how many
+/// nodes were cleaned up. Not for a real-time thread.
+pub fn clean_dead_nodes(deployment: &str) -> Result<usize, IpcError> {
+    let cfg = iceoryx_config(deployment)?;
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Dead(v) = state {
+            dead.push(v);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ioerr("listing nodes", e))?;
+    let mut n = 0;
+    for v in dead {
+        if v.try_remove_stale_resources().is_ok() {
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// After the last node of a deployment has stopped: removes the resources of dead nodes and
+/// then the deployment's persistent node counter (iceoryx2's global management segment, which
+/// outlives every node by design), so a clean stop leaves nothing of the deployment in /dev/shm.
+/// Refuses (returns `Ok(false)`) while any node of the deployment is alive.
+pub fn remove_deployment_domain(deployment: &str) -> Result<bool, IpcError> {
+    clean_dead_nodes(deployment)?;
+    let (alive, dead) = list_nodes(deployment)?;
+    if !alive.is_empty() || !dead.is_empty() {
+        return Ok(false);
+    }
+    let cfg = iceoryx_config(deployment)?;
+    // Safety: no node of this deployment exists (checked just above), and the deployment's
+    // prefix is ours alone: nothing else uses this iceoryx2 domain.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) }
+        .map_err(|e| ioerr("removing the management segment", e))
+}
+
+/// Files of a deployment in /dev/shm (for checks and diagnostics).
+pub fn shm_files(deployment: &str) -> Vec<String> {
+    let prefix = format!("afc_{deployment}_");
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_have_a_fixed_layout() {
+        assert_eq!(core::mem::size_of::<StateSample>(), 4 + 4 + 8 + 8 + 4 + 4 + 8 * MAX_STATE);
+        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8);
+        assert_eq!(core::mem::size_of::<HalStatus>(), 4 + 4 + 8 + 8 + 8 + 8 + 4 + 4 + 8 + 8);
+        assert_eq!(StateSample::default().version, PROTOCOL_VERSION);
+    }
+
+    #[test]
+    fn deployment_names_are_checked() {
+        assert!(check_deployment_name("ex1-pendulum_2").is_ok());
+        for bad in ["", "a/b", "a b", "ü", &"x".repeat(33)] {
+            assert!(check_deployment_name(bad).is_err(), "{bad}");
+        }
+        assert_eq!(service_name("d1", "state"), "afc/d1/state");
+    }
+
+    #[test]
+    fn two_deployments_do_not_cross() {
+        // Real services, real shared memory: a sample sent in one deployment is not seen by a
+        // subscriber of another with the same service names.
+        let pid = std::process::id();
+        let (a, b) = (format!("ipc-test-a-{pid}"), format!("ipc-test-b-{pid}"));
+        let na = node(&a, "test").unwrap();
+        let nb = node(&b, "test").unwrap();
+        let sa = open_services(&na, &a, ServiceSettings { max_buffer: 8 }).unwrap();
+        let sb = open_services(&nb, &b, ServiceSettings { max_buffer: 8 }).unwrap();
+        let pub_a = sa.state.publisher_builder().create().unwrap();
+        let sub_a = sa.state.subscriber_builder().create().unwrap();
+        let sub_b = sb.state.subscriber_builder().create().unwrap();
+        let sample = StateSample { seq: 42, order: 2, ..Default::default() };
+        assert_eq!(pub_a.send_copy(sample).unwrap(), 1);
+        assert_eq!(sub_a.receive().unwrap().map(|s| s.seq), Some(42));
+        assert!(sub_b.receive().unwrap().is_none());
+        let (alive, _) = list_nodes(&a).unwrap();
+        assert_eq!(alive, vec!["afc-test".to_string()]);
+        assert!(!remove_deployment_domain(&a).unwrap(), "removed a domain with a live node");
+        drop((pub_a, sub_a, sub_b, sa, sb, na, nb));
+        for d in [&a, &b] {
+            assert!(remove_deployment_domain(d).unwrap());
+            assert_eq!(shm_files(d), Vec::<String>::new());
+        }
+    }
+}

@@ -1,0 +1,15 @@
+//! Real-time helpers for the stack's processes.
+//!
+//! - [`clock`]: CLOCK_MONOTONIC time and the loop clock, `clock_nanosleep(TIMER_ABSTIME)` to
+//!   absolute deadlines (no drift; iceoryx2's WaitSet timers round to milliseconds).
+//! - [`setup`]: SCHED_FIFO (thread-priority), CPU pinning (core_affinity), `mlockall` and stack
+//!   prefaulting. Without the privileges everything still runs, with warnings.
+//! - [`preflight`]: the report printed at start and by `afc preflight`.
+//! - [`signals`]: SIGINT/SIGTERM as a stop request the loops poll.
+//! - [`alloc_count`]: a global allocator that counts allocations made inside real-time sections.
+
+pub mod alloc_count;
+pub mod clock;
+pub mod preflight;
+pub mod setup;
+pub mod signals;

@@ -1,0 +1,108 @@
+//! The hardware abstraction layer: what the HAL process needs of a plant, be it a simulated
+//! model or a drive on a bus.
+//!
+//! The trait is small and always fallible: [`Hal::activate`] brings the plant to a state in
+//! which commands are applied (a drive: operation enabled), [`Hal::read`] and [`Hal::write`]
+//! run once per cycle on the real-time thread, [`Hal::safe_stop`] puts the plant into its safe
+//! state and must work from any state, [`Hal::deactivate`] leaves it. Construction and
+//! configuration stay out of the trait. Each backend has its own `Copy` error type that maps to
+//! the small [`ErrorKind`].
+//!
+//! [`conformance`] holds the generic tests every backend must pass.
+
+pub mod conformance;
+
+/// The kinds of HAL error, common to all backends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum ErrorKind {
+    /// The operation is not allowed in the current lifecycle state.
+    WrongState,
+    /// A command was NaN, infinite or outside the configured limit; nothing was applied.
+    InvalidCommand,
+    /// The plant's measurement is unusable (NaN, infinite, out of range).
+    InvalidMeasurement,
+    /// The device reported a fault.
+    DeviceFault,
+    /// The device or bus did not answer in time.
+    Timeout,
+    /// An operating-system or bus error.
+    Io,
+    /// Anything else.
+    Other,
+}
+
+/// A backend's error type.
+pub trait HalError: core::fmt::Debug + Copy {
+    fn kind(&self) -> ErrorKind;
+}
+
+/// A simple error carrying only its kind, for backends that need nothing more.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Error(pub ErrorKind);
+
+impl HalError for Error {
+    fn kind(&self) -> ErrorKind {
+        self.0
+    }
+}
+
+impl core::fmt::Display for Error {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "{:?}", self.0)
+    }
+}
+
+/// The capacity of a [`Measurement`]'s state.
+pub const MAX_STATE: usize = 8;
+
+/// One cycle's measurement: `[y, y', ..., y^(n-1)]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    pub order: usize,
+    pub x: [f64; MAX_STATE],
+}
+
+impl Default for Measurement {
+    fn default() -> Self {
+        Measurement { order: 0, x: [0.0; MAX_STATE] }
+    }
+}
+
+impl Measurement {
+    pub fn state(&self) -> &[f64] {
+        &self.x[..self.order.min(MAX_STATE)]
+    }
+}
+
+/// The lifecycle state of a HAL.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lifecycle {
+    /// Constructed, not applying commands.
+    Inactive,
+    /// Applying commands.
+    Active,
+    /// In its safe state after [`Hal::safe_stop`]; [`Hal::activate`] may re-enable it.
+    Stopped,
+}
+
+/// A plant as the HAL process sees it. `cycle` is the cycle number; the period is fixed at
+/// construction.
+pub trait Hal {
+    type Error: HalError;
+
+    /// Brings the plant to the state in which commands are applied. Not real-time.
+    fn activate(&mut self) -> Result<(), Self::Error>;
+    /// Reads this cycle's measurement. Real-time: no allocation, no blocking but on the device.
+    fn read(&mut self, cycle: u64, out: &mut Measurement) -> Result<(), Self::Error>;
+    /// Applies `u` for this cycle (until the next write). Real-time. Rejects NaN, infinite and
+    /// out-of-limit commands with [`ErrorKind::InvalidCommand`] and applies nothing then.
+    fn write(&mut self, cycle: u64, u: f64) -> Result<(), Self::Error>;
+    /// Puts the plant into its safe state (the configured safe reaction). Must succeed from any
+    /// lifecycle state, and be callable repeatedly.
+    fn safe_stop(&mut self) -> Result<(), Self::Error>;
+    /// Leaves the active state (safely). Not real-time.
+    fn deactivate(&mut self) -> Result<(), Self::Error>;
+    /// The current lifecycle state.
+    fn lifecycle(&self) -> Lifecycle;
+}
