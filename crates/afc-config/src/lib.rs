@@ -120,6 +120,46 @@ pub struct PaperComparison {
     pub note: Option<String>,
 }
 
+pub use raw::{Restart, Resume, SafeReaction, Wait};
+
+/// How the runtime's processes run this setup (`afc run`, `afc hal`, `afc controller`,
+/// `afc logger`). Every key has a default, so each simulator config also runs in real time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeConfig {
+    /// Names the deployment's services and shared-memory files.
+    pub deployment: String,
+    pub hal_backend: String,
+    /// Fraction of the period after the state is published by which the command must arrive.
+    pub deadline: f64,
+    /// Consecutive misses for which the last command is held; one more triggers the safe reaction.
+    pub max_misses: u32,
+    pub safe_reaction: SafeReaction,
+    pub resume: Resume,
+    pub command_limit: f64,
+    pub measurement_limit: f64,
+    /// Lockstep: seconds without a command before the HAL gives up.
+    pub stall_timeout: f64,
+    pub wait: Wait,
+    pub poll_lead: f64,
+    pub logger_buffer: usize,
+    pub hal_priority: Option<u8>,
+    pub controller_priority: Option<u8>,
+    pub hal_cpu: Option<usize>,
+    pub controller_cpu: Option<usize>,
+    pub lock_memory: bool,
+    pub mcap: bool,
+    pub csv: bool,
+    pub chunk_messages: usize,
+    pub restart_hal: Restart,
+    pub restart_controller: Restart,
+    pub restart_logger: Restart,
+    pub restart_delay: f64,
+    pub max_restarts: u32,
+    pub ready_timeout: f64,
+    pub bumpless: bool,
+    pub ramp: f64,
+}
+
 /// A validated configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -129,6 +169,7 @@ pub struct Config {
     pub reference: ReferenceConfig,
     pub controller: AfcmacParams,
     pub paper: Vec<PaperComparison>,
+    pub runtime: RuntimeConfig,
     /// Conditions that do not stop the run but deserve to be read (printed by `afc check`).
     pub warnings: Vec<String>,
 }
@@ -268,6 +309,8 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
         substeps: r.substeps,
         command_delay: r.command_delay,
     };
+
+    let runtime = validate_runtime(&file, path, &run)?;
 
     // [plant]
     let positive = |key: &str, v: f64| if v > 0.0 { Ok(v) } else { Err(err(key, format!("must be > 0, got {v}"))) };
@@ -456,5 +499,99 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
         paper.push(PaperComparison { figure: p.figure, metric: p.metric, value: p.value, note: p.note });
     }
 
-    Ok(Config { path: path.into(), run, plant, reference, controller: params, paper, warnings })
+    Ok(Config { path: path.into(), run, plant, reference, controller: params, paper, runtime, warnings })
+}
+
+fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<RuntimeConfig, ConfigError> {
+    let err = |key: &str, reason: String| ConfigError { file: path.into(), key: key.into(), reason };
+    let deployment = match &file.deployment.name {
+        Some(n) => n.clone(),
+        None => path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "afc".into()),
+    };
+    if deployment.is_empty()
+        || deployment.len() > 32
+        || !deployment.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        return Err(err("deployment.name", format!("`{deployment}` must be 1-32 characters of [A-Za-z0-9_-]")));
+    }
+    let h = &file.hal;
+    if h.backend != "sim" {
+        return Err(err("hal.backend", format!("`{}` is not a backend (available: \"sim\")", h.backend)));
+    }
+    if !(h.deadline > 0.0 && h.deadline < 1.0) {
+        return Err(err("hal.deadline", format!("must be a fraction of the period in (0, 1), got {}", h.deadline)));
+    }
+    if h.max_misses > 1000 {
+        return Err(err("hal.max_misses", format!("must be at most 1000, got {}", h.max_misses)));
+    }
+    let limit = |key: &str, v: Option<f64>| match v {
+        None => Ok(f64::INFINITY),
+        Some(v) if v > 0.0 => Ok(v),
+        Some(v) => Err(err(key, format!("must be > 0, got {v}"))),
+    };
+    if !(h.stall_timeout > 0.0) {
+        return Err(err("hal.stall_timeout", format!("must be > 0 s, got {}", h.stall_timeout)));
+    }
+    let i = &file.ipc;
+    if !(i.poll_lead >= 0.0 && i.poll_lead < run.sample_period) {
+        return Err(err("ipc.poll_lead", format!("must be in [0, sample_period), got {}", i.poll_lead)));
+    }
+    if !(16..=1 << 20).contains(&i.logger_buffer) {
+        return Err(err("ipc.logger_buffer", format!("must be in 16..=1048576 samples, got {}", i.logger_buffer)));
+    }
+    let rt = &file.realtime;
+    for (key, p) in
+        [("realtime.hal_priority", rt.hal_priority), ("realtime.controller_priority", rt.controller_priority)]
+    {
+        if let Some(p) = p
+            && !(1..=99).contains(&p)
+        {
+            return Err(err(key, format!("SCHED_FIFO priorities are 1..=99, got {p}")));
+        }
+    }
+    let l = &file.logger;
+    if l.chunk_messages == 0 {
+        return Err(err("logger.chunk_messages", "must be at least 1".into()));
+    }
+    let s = &file.supervisor;
+    if !(s.restart_delay >= 0.0) {
+        return Err(err("supervisor.restart_delay", format!("must be >= 0 s, got {}", s.restart_delay)));
+    }
+    if !(s.ready_timeout > 0.0) {
+        return Err(err("supervisor.ready_timeout", format!("must be > 0 s, got {}", s.ready_timeout)));
+    }
+    let e = &file.engage;
+    if !(e.ramp >= 0.0) {
+        return Err(err("engage.ramp", format!("must be >= 0 s, got {}", e.ramp)));
+    }
+    Ok(RuntimeConfig {
+        deployment,
+        hal_backend: h.backend.clone(),
+        deadline: h.deadline,
+        max_misses: h.max_misses,
+        safe_reaction: h.safe_reaction,
+        resume: h.resume,
+        command_limit: limit("hal.command_limit", h.command_limit)?,
+        measurement_limit: limit("hal.measurement_limit", h.measurement_limit)?,
+        stall_timeout: h.stall_timeout,
+        wait: i.wait,
+        poll_lead: i.poll_lead,
+        logger_buffer: i.logger_buffer,
+        hal_priority: rt.hal_priority,
+        controller_priority: rt.controller_priority,
+        hal_cpu: rt.hal_cpu,
+        controller_cpu: rt.controller_cpu,
+        lock_memory: rt.lock_memory,
+        mcap: l.mcap,
+        csv: l.csv,
+        chunk_messages: l.chunk_messages,
+        restart_hal: s.restart_hal,
+        restart_controller: s.restart_controller,
+        restart_logger: s.restart_logger,
+        restart_delay: s.restart_delay,
+        max_restarts: s.max_restarts,
+        ready_timeout: s.ready_timeout,
+        bumpless: e.bumpless,
+        ramp: e.ramp,
+    })
 }

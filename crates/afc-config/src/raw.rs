@@ -13,6 +13,171 @@ pub struct File {
     /// What the paper reports for this run, to compare against (documentation, not control).
     #[serde(default)]
     pub paper: Vec<PaperResult>,
+    #[serde(default)]
+    pub deployment: Deployment,
+    #[serde(default)]
+    pub hal: Hal,
+    #[serde(default)]
+    pub ipc: Ipc,
+    #[serde(default)]
+    pub realtime: Realtime,
+    #[serde(default)]
+    pub logger: Logger,
+    #[serde(default)]
+    pub supervisor: Supervisor,
+    #[serde(default)]
+    pub engage: Engage,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Deployment {
+    pub name: Option<String>,
+}
+
+#[derive(Debug, Deserialize, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SafeReaction {
+    ZeroTorque,
+    Hold,
+    QuickStop,
+}
+
+#[derive(Debug, Deserialize, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Resume {
+    Auto,
+    Rearm,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Hal {
+    pub backend: String,
+    pub deadline: f64,
+    pub max_misses: u32,
+    pub safe_reaction: SafeReaction,
+    pub resume: Resume,
+    pub command_limit: Option<f64>,
+    pub measurement_limit: Option<f64>,
+    pub stall_timeout: f64,
+}
+
+impl Default for Hal {
+    fn default() -> Self {
+        Hal {
+            backend: "sim".into(),
+            deadline: 0.5,
+            max_misses: 3,
+            safe_reaction: SafeReaction::ZeroTorque,
+            resume: Resume::Auto,
+            command_limit: None,
+            measurement_limit: None,
+            stall_timeout: 5.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Wait {
+    Poll,
+    Event,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Ipc {
+    pub wait: Wait,
+    pub poll_lead: f64,
+    pub logger_buffer: usize,
+}
+
+impl Default for Ipc {
+    fn default() -> Self {
+        Ipc { wait: Wait::Poll, poll_lead: 0.0002, logger_buffer: 16384 }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Realtime {
+    pub hal_priority: Option<u8>,
+    pub controller_priority: Option<u8>,
+    pub hal_cpu: Option<usize>,
+    pub controller_cpu: Option<usize>,
+    pub lock_memory: bool,
+}
+
+impl Default for Realtime {
+    fn default() -> Self {
+        Realtime {
+            hal_priority: Some(80),
+            controller_priority: Some(79),
+            hal_cpu: None,
+            controller_cpu: None,
+            lock_memory: true,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Logger {
+    pub mcap: bool,
+    pub csv: bool,
+    pub chunk_messages: usize,
+}
+
+impl Default for Logger {
+    fn default() -> Self {
+        Logger { mcap: true, csv: false, chunk_messages: 1000 }
+    }
+}
+
+#[derive(Debug, Deserialize, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    Never,
+    OnFailure,
+    Always,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Supervisor {
+    pub restart_hal: Restart,
+    pub restart_controller: Restart,
+    pub restart_logger: Restart,
+    pub restart_delay: f64,
+    pub max_restarts: u32,
+    pub ready_timeout: f64,
+}
+
+impl Default for Supervisor {
+    fn default() -> Self {
+        Supervisor {
+            restart_hal: Restart::Never,
+            restart_controller: Restart::OnFailure,
+            restart_logger: Restart::OnFailure,
+            restart_delay: 0.1,
+            max_restarts: 10,
+            ready_timeout: 20.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Engage {
+    pub bumpless: bool,
+    pub ramp: f64,
+}
+
+impl Default for Engage {
+    fn default() -> Self {
+        Engage { bumpless: false, ramp: 0.5 }
+    }
 }
 
 #[derive(Debug, Deserialize)]

@@ -10,6 +10,8 @@
 //! Every side opens a service with the same definition ([`ServiceSettings`]), as iceoryx2
 //! requires of processes that may start in any order.
 
+pub use iceoryx2;
+
 use iceoryx2::config::Config;
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
@@ -28,6 +30,9 @@ pub mod hal_flags {
     pub const LOCKSTEP: u32 = 1 << 1;
     /// The safe reaction is active: commands are not applied.
     pub const SAFE_REACTION: u32 = 1 << 2;
+    /// The HAL woke after this cycle's deadline had passed: the cycles in between were skipped
+    /// (each counted as a miss) and the last command was held through them.
+    pub const OVERRUN: u32 = 1 << 8;
     /// This cycle's command missed its deadline; the last command was held.
     pub const COMMAND_HELD: u32 = 1 << 3;
     /// The measurement of this cycle was invalid (NaN, infinite or out of range).
@@ -53,6 +58,9 @@ pub struct StateSample {
     pub t_mono_ns: u64,
     pub order: u32,
     pub _reserved: u32,
+    /// Samples this HAL process has published before this one: consecutive even where the HAL
+    /// skips overdue cycles, so a subscriber can count what it missed.
+    pub index: u64,
     /// `[y, y', ..., y^(n-1)]`; entries past `order` are zero.
     pub x: [f64; MAX_STATE],
 }
@@ -66,6 +74,7 @@ impl Default for StateSample {
             t_mono_ns: 0,
             order: 0,
             _reserved: 0,
+            index: 0,
             x: [0.0; MAX_STATE],
         }
     }
@@ -91,6 +100,9 @@ pub struct CommandSample {
     pub s2: f64,
     pub yd: f64,
     pub w_norm: f64,
+    /// Commands this controller process has published before this one (a restarted controller
+    /// starts again at 0): lets the logger count the commands it missed.
+    pub index: u64,
     /// Time spent in the control step (reference and AFCMAC), ns.
     pub compute_ns: u64,
     /// CLOCK_MONOTONIC when the command was published, ns.
@@ -113,6 +125,7 @@ impl Default for CommandSample {
             s2: 0.0,
             yd: 0.0,
             w_norm: 0.0,
+            index: 0,
             compute_ns: 0,
             t_mono_ns: 0,
         }
@@ -127,6 +140,8 @@ pub struct HalStatus {
     pub version: u32,
     pub hal_flags: u32,
     pub seq: u64,
+    /// Status samples published before this one (as [`StateSample::index`]).
+    pub index: u64,
     /// The input applied to the plant over this cycle.
     pub applied_u: f64,
     /// The sequence number of the command applied (or held).
@@ -146,6 +161,7 @@ impl Default for HalStatus {
             version: PROTOCOL_VERSION,
             hal_flags: 0,
             seq: 0,
+            index: 0,
             applied_u: 0.0,
             command_seq: 0,
             misses_total: 0,
@@ -352,9 +368,9 @@ mod tests {
 
     #[test]
     fn payloads_have_a_fixed_layout() {
-        assert_eq!(core::mem::size_of::<StateSample>(), 4 + 4 + 8 + 8 + 4 + 4 + 8 * MAX_STATE);
-        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8);
-        assert_eq!(core::mem::size_of::<HalStatus>(), 4 + 4 + 8 + 8 + 8 + 8 + 4 + 4 + 8 + 8);
+        assert_eq!(core::mem::size_of::<StateSample>(), 4 + 4 + 8 + 8 + 4 + 4 + 8 + 8 * MAX_STATE);
+        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8 + 8);
+        assert_eq!(core::mem::size_of::<HalStatus>(), 4 + 4 + 8 + 8 + 8 + 8 + 8 + 4 + 4 + 8 + 8);
         assert_eq!(StateSample::default().version, PROTOCOL_VERSION);
     }
 

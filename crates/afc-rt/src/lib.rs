@@ -6,10 +6,12 @@
 //!   prefaulting. Without the privileges everything still runs, with warnings.
 //! - [`preflight`]: the report printed at start and by `afc preflight`.
 //! - [`signals`]: SIGINT/SIGTERM as a stop request the loops poll.
+//! - [`latency`]: HdrHistogram latency records, their percentiles and their log files.
 //! - [`alloc_count`]: a global allocator that counts allocations made inside real-time sections.
 
 pub mod alloc_count;
 pub mod clock;
+pub mod latency;
 pub mod preflight;
 pub mod setup;
 pub mod signals;

@@ -1,9 +1,15 @@
-//! SIGINT and SIGTERM as a stop request: the handler only sets a flag, which the loops read.
+//! SIGINT and SIGTERM as a stop request, SIGUSR1 as a re-arm request: the handlers only set
+//! flags, which the loops read.
 
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
 static STOP: AtomicBool = AtomicBool::new(false);
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
+static REARM: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_rearm(_sig: libc::c_int) {
+    REARM.store(true, Ordering::SeqCst);
+}
 
 extern "C" fn on_signal(sig: libc::c_int) {
     SIGNAL.store(sig, Ordering::SeqCst);
@@ -21,7 +27,16 @@ pub fn install() {
         libc::sigaction(libc::SIGINT, &sa, core::ptr::null_mut());
         libc::sigaction(libc::SIGTERM, &sa, core::ptr::null_mut());
         libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+        let mut re: libc::sigaction = core::mem::zeroed();
+        re.sa_sigaction = on_rearm as *const () as usize;
+        libc::sigemptyset(&mut re.sa_mask);
+        libc::sigaction(libc::SIGUSR1, &re, core::ptr::null_mut());
     }
+}
+
+/// Whether SIGUSR1 (the operator's re-arm request) arrived since the last call.
+pub fn take_rearm() -> bool {
+    REARM.swap(false, Ordering::SeqCst)
 }
 
 /// Whether a stop was requested.

@@ -92,13 +92,20 @@ impl Simulation {
     }
 }
 
-/// The index of the first sample after the transient (see [`SummaryBuilder`]).
-pub fn transient_end(cfg: &Config) -> u64 {
-    let t = cfg.reference.signal.first_switch().filter(|&t| t < cfg.run.duration).unwrap_or(0.1 * cfg.run.duration);
-    ((t / cfg.run.sample_period).ceil() as u64).min(cfg.run.steps)
+/// The index of the first sample after the transient (see [`SummaryBuilder`]) in a run of
+/// `steps` samples: the first reference switch, or 10 % of the run where it has none.
+pub fn transient_end(cfg: &Config, steps: u64) -> u64 {
+    let duration = steps as f64 * cfg.run.sample_period;
+    let t = cfg.reference.signal.first_switch().filter(|&t| t < duration).unwrap_or(0.1 * duration);
+    ((t / cfg.run.sample_period).ceil() as u64).min(steps)
 }
 
-/// A summary builder with this configuration's windows.
+/// A summary builder with this configuration's windows, for a run of `steps` samples.
+pub fn summary_builder_for(cfg: &Config, steps: u64) -> SummaryBuilder {
+    SummaryBuilder::new(steps, cfg.run.sample_period, transient_end(cfg, steps))
+}
+
+/// A summary builder for the configuration's own run length.
 pub fn summary_builder(cfg: &Config) -> SummaryBuilder {
-    SummaryBuilder::new(cfg.run.steps, cfg.run.sample_period, transient_end(cfg))
+    summary_builder_for(cfg, cfg.run.steps)
 }

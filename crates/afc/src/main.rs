@@ -4,12 +4,17 @@
 mod check;
 mod progress;
 mod reproduce;
+mod runtime;
 mod sim;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+/// Counts allocations made inside the real-time loops (reported, and asserted zero by tests).
+#[global_allocator]
+static ALLOC: afc_rt::alloc_count::CountingAlloc = afc_rt::alloc_count::CountingAlloc;
 
 #[derive(Parser, Debug)]
 #[command(name = "afc", version, about = "Adaptive fuzzy CMAC control: design, simulation and real-time control")]
@@ -51,14 +56,33 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Run the HAL, controller and logger as separate processes over iceoryx2, supervised.
+    Run(runtime::run::RunArgs),
+    /// The HAL process: owns the period, reads the plant, publishes the state, applies commands.
+    Hal(runtime::hal::HalArgs),
+    /// The controller process: answers each state sample with an AFCMAC command.
+    Controller(runtime::RoleArgs),
+    /// The logger process: writes every service to an MCAP file (and optionally CSV).
+    Logger(runtime::logger::LoggerArgs),
+    /// Print what this machine offers a real-time loop.
+    Preflight,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    afc_rt::alloc_count::trace_from_env();
     let result = match cli.command {
         Command::Check { config } => check::run(&config),
         Command::Sim { config, out, json, no_plots } => sim::run(&config, out, json, !no_plots),
         Command::Reproduce { configs, out, no_plots } => reproduce::run(configs, &out, !no_plots),
+        Command::Run(a) => runtime::run::run(a),
+        Command::Hal(a) => runtime::hal::run(a),
+        Command::Controller(a) => runtime::controller::run(a),
+        Command::Logger(a) => runtime::logger::run(a),
+        Command::Preflight => {
+            print!("{}", afc_rt::preflight::report(Some(80)));
+            Ok(())
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -151,6 +151,8 @@ pub struct ReferenceModel {
     signal: Signal,
     period: f64,
     k: u64,
+    /// The sample `x0` belongs to.
+    k0: u64,
 }
 
 impl ReferenceModel {
@@ -198,7 +200,7 @@ impl ReferenceModel {
         a[..n].copy_from_slice(coefficients);
         let mut x0 = [0.0; MAX_ORDER];
         x0[..n].copy_from_slice(initial);
-        Ok(ReferenceModel { n, a, gain, ad, bd, x0, x: x0, signal, period, k: 0 })
+        Ok(ReferenceModel { n, a, gain, ad, bd, x0, x: x0, signal, period, k: 0, k0: 0 })
     }
 
     pub fn order(&self) -> usize {
@@ -249,12 +251,29 @@ impl ReferenceModel {
         self.k += 1;
     }
 
-    /// Moves to sample `k` (from the start if `k` is behind): the same state as `k` calls of
-    /// [`ReferenceModel::advance`] from the initial state, bit for bit.
+    /// Restarts the model at sample `k` from `state` (`[yd, ..., yd^(n-1)]`): for a bumpless
+    /// start from the measured state. Entries beyond the order are ignored; non-finite entries
+    /// leave the model unchanged (returns false).
+    pub fn restart_at(&mut self, k: u64, state: &[f64]) -> bool {
+        let n = self.n;
+        if state.len() < n || state[..n].iter().any(|v| !v.is_finite()) {
+            return false;
+        }
+        self.x = [0.0; MAX_ORDER];
+        self.x[..n].copy_from_slice(&state[..n]);
+        self.x0 = self.x;
+        self.k = k;
+        self.k0 = k;
+        true
+    }
+
+    /// Moves to sample `k` (from the initial state if `k` is behind): the same state as calls
+    /// of [`ReferenceModel::advance`] from the initial state, bit for bit. A `k` before the
+    /// initial sample leaves the model at its initial sample.
     pub fn seek(&mut self, k: u64) {
         if k < self.k {
             self.x = self.x0;
-            self.k = 0;
+            self.k = self.k0;
         }
         while self.k < k {
             self.advance();

@@ -1,0 +1,190 @@
+//! `afc controller CONFIG`: waits for state samples, runs the AFCMAC step with the reference at
+//! the sample's time (`seq * period`, so a restarted controller continues the same
+//! trajectory), and publishes the command.
+//!
+//! Waiting is event-driven (a listener on the HAL's state event) or polling: sleep until
+//! shortly before the expected sample, then spin for at most one period (a SCHED_FIFO thread
+//! that spins for a whole second is throttled). Only the newest sample is answered; a gap in
+//! the sequence (a stall, a restart) resets the s2 estimator so it does not spike.
+//!
+//! Known limit: iceoryx2 0.10 allocates when a publisher connects to a new subscriber (for
+//! example a restarted logger); the connections are made before the loop starts, but one made
+//! mid-run shows in the report's `rt_allocations`.
+
+use std::time::Duration;
+
+use afc_config::{Config, Wait};
+use afc_ipc::iceoryx2::port::update_connections::UpdateConnections as _;
+use afc_ipc::{CommandSample, PROTOCOL_VERSION, ServiceSettings, StateSample};
+use afc_rt::clock::{now_ns, sleep_until_ns};
+use afc_rt::latency::{Latency, Stats};
+use afc_rt::{alloc_count, signals};
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use super::{RoleArgs, ready, realtime_setup, write_report};
+
+#[derive(Debug, Serialize)]
+pub struct ControllerReport {
+    pub pid: u32,
+    pub steps: u64,
+    pub first_seq: Option<u64>,
+    pub last_seq: Option<u64>,
+    pub gaps: u64,
+    pub compute: Stats,
+    pub rt_allocations: u64,
+    pub rt_pool_allocations: u64,
+    pub sched_policy: String,
+    pub sched_priority: i32,
+}
+
+pub fn run(args: RoleArgs) -> Result<()> {
+    signals::install();
+    let cfg = Config::load(&args.config)?;
+    let rt = &cfg.runtime;
+    let period_ns = (cfg.run.sample_period * 1e9).round() as u64;
+    let lead_ns = (rt.poll_lead * 1e9) as u64;
+    let mut ctrl = cfg.build_controller();
+    let mut reference = cfg.build_reference();
+    let n = ctrl.order();
+
+    let node = afc_ipc::node(&rt.deployment, "controller")?;
+    let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
+    let state_sub = services.state.subscriber_builder().buffer_size(16).create().context("state subscriber")?;
+    let cmd_pub = services.command.publisher_builder().create().context("command publisher")?;
+    let listener = services.state_event.listener_builder().create().context("state listener")?;
+
+    realtime_setup(
+        "controller",
+        &afc_rt::setup::RtRequest {
+            fifo_priority: rt.controller_priority,
+            cpu: rt.controller_cpu,
+            lock_memory: rt.lock_memory,
+        },
+    );
+    let (policy, prio) = afc_rt::setup::current_policy();
+    let mut compute = Latency::new("compute");
+    let (mut steps, mut gaps, mut index) = (0u64, 0u64, 0u64);
+    let (mut first_seq, mut last_seq): (Option<u64>, Option<u64>) = (None, None);
+    let mut last_rx_ns = 0u64;
+    let mut engage_seq = None::<u64>;
+    let ramp_samples = (rt.ramp / cfg.run.sample_period).max(1.0);
+
+    ready("controller");
+    while !signals::stop_requested() {
+        // Wait for the next sample.
+        let sample = match rt.wait {
+            Wait::Event => {
+                let _ = listener.timed_wait(|_| {}, Duration::from_millis(50));
+                newest(&state_sub)
+            }
+            Wait::Poll => {
+                if !args.lockstep && last_rx_ns != 0 {
+                    // Sleep until shortly before the expected sample.
+                    let expected = last_rx_ns + period_ns;
+                    if now_ns() + lead_ns < expected {
+                        sleep_until_ns(expected - lead_ns);
+                    }
+                }
+                let spin_until = now_ns() + period_ns.max(1_000_000);
+                let mut s = newest(&state_sub);
+                while s.is_none() && now_ns() < spin_until && !signals::stop_requested() {
+                    core::hint::spin_loop();
+                    s = newest(&state_sub);
+                }
+                if s.is_none() {
+                    // Nothing for a while (HAL idle or dead): back off without spinning.
+                    last_rx_ns = 0;
+                    sleep_until_ns(now_ns() + period_ns.max(200_000));
+                }
+                s
+            }
+        };
+        let Some(s) = sample else { continue };
+        // Start-up ends with the first sample: connecting to the HAL's publisher (which
+        // iceoryx2 does on the first receive) allocates; nothing after that may.
+        if first_seq.is_none() {
+            // Connect to the subscribers now (it allocates), not inside the first send.
+            let _ = cmd_pub.update_connections();
+            alloc_count::enter();
+        }
+        last_rx_ns = s.t_mono_ns;
+        if s.version != PROTOCOL_VERSION {
+            continue;
+        }
+        let t0 = now_ns();
+        let k = s.seq;
+        if last_seq.is_none_or(|l| k != l + 1) {
+            if last_seq.is_some() {
+                gaps += 1;
+            }
+            ctrl.reset_s2();
+            if rt.bumpless && engage_seq.is_none() {
+                // Start the reference from the measured state; ramp the command in.
+                let mut init = [0.0; afc_ipc::MAX_STATE];
+                init[..n].copy_from_slice(&s.x[..n]);
+                reference.restart_at(k, &init[..n]);
+                engage_seq = Some(k);
+            }
+        }
+        // One step forward on consecutive samples; a catch-up after a gap or a restart.
+        reference.seek(k);
+        first_seq.get_or_insert(k);
+        let yd = reference.derivatives();
+        let out = ctrl.step(&s.x[..n], &yd);
+        let alpha = match engage_seq {
+            Some(k0) => ((k - k0) as f64 / ramp_samples).min(1.0),
+            None => 1.0,
+        };
+        let compute_ns = now_ns() - t0;
+        compute.record(compute_ns);
+        let cmd = CommandSample {
+            version: PROTOCOL_VERSION,
+            flags: out.flags,
+            seq: k,
+            u: alpha * out.u,
+            u_fcmac: out.u_fcmac,
+            u_r: out.u_r,
+            d_hat: out.d_hat,
+            e: out.e,
+            e_s: out.e_s,
+            s1: out.s1,
+            s2: out.s2,
+            yd: yd[0],
+            w_norm: out.w_norm,
+            index,
+            compute_ns,
+            t_mono_ns: now_ns(),
+        };
+        let _ = cmd_pub.send_copy(cmd);
+        index += 1;
+        steps += 1;
+        last_seq = Some(k);
+    }
+    alloc_count::leave();
+    let report = ControllerReport {
+        pid: std::process::id(),
+        steps,
+        first_seq,
+        last_seq,
+        gaps,
+        compute: compute.stats(),
+        rt_allocations: alloc_count::count(),
+        rt_pool_allocations: alloc_count::pooled(),
+        sched_policy: policy,
+        sched_priority: prio,
+    };
+    write_report(&args.out, &format!("controller-report-{}.json", std::process::id()), &report)?;
+    Ok(())
+}
+
+/// The newest state sample waiting, discarding older ones.
+fn newest(
+    sub: &afc_ipc::iceoryx2::port::subscriber::Subscriber<afc_ipc::iceoryx2::service::ipc::Service, StateSample, ()>,
+) -> Option<StateSample> {
+    let mut last = None;
+    while let Ok(Some(s)) = sub.receive() {
+        last = Some(*s);
+    }
+    last
+}

@@ -1,0 +1,422 @@
+//! `afc hal CONFIG`: owns the period. Each cycle it reads the plant, publishes the state, waits
+//! for this cycle's command until the deadline, then writes it (or holds the last one, or makes
+//! the safe reaction). One policy, one counter: up to `hal.max_misses` consecutive misses hold
+//! the last command; the next one makes the safe reaction. A dead or stalled controller is
+//! simply a run of misses.
+//!
+//! Architecture invariant: the cycle loop does not allocate, lock or log. Its records (miss
+//! runs, faults) are preallocated; node supervision (iceoryx2's node list, dead-node clean-up)
+//! runs on a separate thread and reaches the loop through atomics.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::time::{Duration, SystemTime};
+
+use afc_config::{Config, Resume, SafeReaction};
+use afc_hal::{Hal, HalError, Measurement};
+use afc_ipc::iceoryx2::port::update_connections::UpdateConnections as _;
+use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
+use afc_ipc::{CommandSample, HalStatus, PROTOCOL_VERSION, ServiceSettings, StateSample, hal_flags};
+use afc_rt::clock::{LoopClock, now_ns};
+use afc_rt::latency::{Latency, Stats};
+use afc_rt::{alloc_count, signals};
+use afc_sim::{Summary, summary_builder_for};
+use anyhow::{Context, Result, bail};
+use hal_sim::SimHal;
+use serde::Serialize;
+
+use super::{RoleArgs, ready, realtime_setup, write_report};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct HalArgs {
+    #[command(flatten)]
+    pub role: RoleArgs,
+    /// Cycles to run [default: the config's run length].
+    #[arg(long)]
+    pub cycles: Option<u64>,
+}
+
+/// Why the HAL made its safe reaction (or stopped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Cause {
+    /// More than `max_misses` consecutive commands missed their deadline.
+    CommandsMissed,
+    /// A command was NaN, infinite or beyond `hal.command_limit`.
+    InvalidCommand,
+    /// The measurement was NaN, infinite or beyond `hal.measurement_limit`.
+    InvalidMeasurement,
+    /// The backend reported an error.
+    BackendError,
+    /// Lockstep: no command for `hal.stall_timeout`.
+    Stalled,
+    /// The HAL itself woke after a cycle's deadline: the overdue cycles were skipped (each is a
+    /// miss, with the last command held), and the run of misses grew past `max_misses`.
+    Overrun,
+    /// Commands are back and the loop applies them again.
+    Resumed,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Fault {
+    pub cycle: u64,
+    pub cause: Cause,
+    pub reaction: &'static str,
+}
+
+/// A run of consecutive missed cycles.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MissRun {
+    pub first: u64,
+    pub count: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct HalReport {
+    pub deployment: String,
+    pub lockstep: bool,
+    pub cycles: u64,
+    pub last_seq: Option<u64>,
+    pub period_s: f64,
+    pub deadline_misses: u64,
+    /// Of the misses, cycles skipped because the HAL woke too late for them.
+    pub overrun_cycles: u64,
+    pub miss_runs: Vec<MissRun>,
+    pub miss_runs_dropped: u64,
+    pub faults: Vec<Fault>,
+    pub faults_dropped: u64,
+    pub commands_applied: u64,
+    pub summary: Summary,
+    pub wakeup: Stats,
+    pub ipc: Stats,
+    pub compute: Stats,
+    pub latency_log: String,
+    pub sched_policy: String,
+    pub sched_priority: i32,
+    pub rt_allocations: u64,
+    pub rt_pool_allocations: u64,
+    pub stopped_by_signal: Option<i32>,
+}
+
+const MAX_RECORDS: usize = 65536;
+
+fn reaction_name(r: SafeReaction) -> &'static str {
+    match r {
+        SafeReaction::ZeroTorque => "zero_torque",
+        SafeReaction::Hold => "hold",
+        SafeReaction::QuickStop => "quick_stop",
+    }
+}
+
+pub fn run(args: HalArgs) -> Result<()> {
+    signals::install();
+    let cfg = Config::load(&args.role.config)?;
+    let rt = &cfg.runtime;
+    let lockstep = args.role.lockstep;
+    let cycles = args.cycles.unwrap_or(cfg.run.steps);
+    let period = cfg.run.sample_period;
+    let period_ns = (period * 1e9).round() as u64;
+    let deadline_ns = (rt.deadline * period * 1e9) as u64;
+    let stall_ns = (rt.stall_timeout * 1e9) as u64;
+
+    let mut hal = SimHal::new(cfg.build_plant(), period, cfg.run.substeps, cfg.run.command_delay, rt.command_limit);
+    let node = afc_ipc::node(&rt.deployment, "hal")?;
+    let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
+    let state_pub = services.state.publisher_builder().create().context("state publisher")?;
+    let status_pub = services.status.publisher_builder().create().context("status publisher")?;
+    let cmd_sub = services.command.subscriber_builder().buffer_size(16).create().context("command subscriber")?;
+    let notifier = services.state_event.notifier_builder().create().context("state notifier")?;
+
+    // Node supervision off the real-time thread.
+    let flags = Arc::new(AtomicU32::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+    let watcher = {
+        let (flags, done, deployment) = (flags.clone(), done.clone(), rt.deployment.clone());
+        std::thread::Builder::new().name("hal-supervise".into()).spawn(move || supervise(&deployment, &flags, &done))?
+    };
+
+    // Wait for the controller's ports before the first cycle, so cycle 0 is not a miss.
+    let t0 = std::time::Instant::now();
+    while services.command.dynamic_config().number_of_publishers() == 0
+        || services.state.dynamic_config().number_of_subscribers() == 0
+    {
+        if signals::stop_requested() {
+            bail!("stopped before the controller connected");
+        }
+        if t0.elapsed() > Duration::from_secs_f64(cfg.runtime.ready_timeout) {
+            bail!("no controller connected to deployment `{}` within {} s", rt.deployment, cfg.runtime.ready_timeout);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+
+    eprint!("{}", afc_rt::preflight::report(rt.hal_priority));
+    let rt_out = realtime_setup(
+        "hal",
+        &afc_rt::setup::RtRequest { fifo_priority: rt.hal_priority, cpu: rt.hal_cpu, lock_memory: rt.lock_memory },
+    );
+    let (policy, prio) = afc_rt::setup::current_policy();
+    let _ = rt_out;
+
+    hal.activate().map_err(|e| anyhow::anyhow!("activating the HAL: {:?}", e.kind()))?;
+    let mut wakeup = Latency::new("wakeup");
+    let mut ipc = Latency::new("ipc");
+    let mut compute = Latency::new("compute");
+    let mut miss_runs: Vec<MissRun> = Vec::with_capacity(MAX_RECORDS);
+    let mut faults: Vec<Fault> = Vec::with_capacity(MAX_RECORDS);
+    let (mut miss_runs_dropped, mut faults_dropped) = (0u64, 0u64);
+    let mut summary = summary_builder_for(&cfg, cycles);
+    let mut m = Measurement::default();
+    let (mut misses, mut consecutive, mut applied, mut overruns, mut index) = (0u64, 0u32, 0u64, 0u64, 0u64);
+    let mut last_u = 0.0;
+    let mut last_cmd_seq = 0u64;
+    let mut in_safe = false;
+    let mut last_seq = None;
+    let base_flags = hal_flags::SIMULATED | if lockstep { hal_flags::LOCKSTEP } else { 0 };
+    let started = SystemTime::now();
+    let start_mono = now_ns();
+    let clock = LoopClock::starting_in(period_ns, 2_000_000);
+
+    let mut fault = |faults: &mut Vec<Fault>, cycle, cause, reaction| {
+        if faults.len() < faults.capacity() {
+            faults.push(Fault { cycle, cause, reaction });
+        } else {
+            faults_dropped += 1;
+        }
+    };
+
+    // Connect to the subscribers now (it allocates), not inside the first send.
+    let _ = state_pub.update_connections();
+    let _ = status_pub.update_connections();
+    ready("hal");
+    alloc_count::enter();
+    let mut k = 0u64;
+    while k < cycles {
+        if signals::stop_requested() {
+            break;
+        }
+        let wake = if lockstep { 0 } else { clock.wait(k) };
+        let mut flags_now = base_flags | flags.load(Ordering::Relaxed);
+        if !lockstep {
+            wakeup.record(wake);
+            // Woken after this cycle's deadline: the cycles that are already over are skipped.
+            // The plant ran through them with the last command held, so each is a miss.
+            let overdue =
+                (wake.saturating_sub(deadline_ns) / period_ns + u64::from(wake > deadline_ns)).min(cycles - k - 1);
+            if overdue > 0 {
+                flags_now |= hal_flags::OVERRUN;
+                for j in k..k + overdue {
+                    record_miss(&mut miss_runs, &mut miss_runs_dropped, j);
+                }
+                misses += overdue;
+                overruns += overdue;
+                consecutive = consecutive.saturating_add(overdue as u32);
+                if consecutive > rt.max_misses && !in_safe {
+                    fault(&mut faults, k + overdue - 1, Cause::Overrun, reaction_name(rt.safe_reaction));
+                    safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                    in_safe = true;
+                }
+                k += overdue;
+            }
+        }
+        let read_ok = hal.read(k, &mut m).is_ok();
+        let valid = read_ok && m.state().iter().all(|v| v.is_finite() && v.abs() <= rt.measurement_limit);
+        let mut state = StateSample {
+            version: PROTOCOL_VERSION,
+            seq: k,
+            index,
+            t_mono_ns: now_ns(),
+            order: m.order as u32,
+            ..StateSample::default()
+        };
+        state.x[..m.order].copy_from_slice(m.state());
+        if !valid {
+            flags_now |= hal_flags::MEASUREMENT_INVALID;
+            if !in_safe {
+                fault(
+                    &mut faults,
+                    k,
+                    if read_ok { Cause::InvalidMeasurement } else { Cause::BackendError },
+                    reaction_name(rt.safe_reaction),
+                );
+                safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                in_safe = true;
+            }
+        }
+        state.hal_flags = flags_now | if in_safe { hal_flags::SAFE_REACTION } else { 0 };
+        let _ = state_pub.send_copy(state);
+        if rt.wait == afc_config::Wait::Event {
+            let _ = notifier.notify();
+        }
+        let t_pub = now_ns();
+        let deadline = if lockstep { t_pub + stall_ns } else { clock.due_ns(k) + deadline_ns };
+
+        // Wait for this cycle's command; older ones (late answers) are discarded.
+        let mut got: Option<CommandSample> = None;
+        loop {
+            while let Ok(Some(s)) = cmd_sub.receive() {
+                if s.version == PROTOCOL_VERSION && s.seq == k {
+                    got = Some(*s);
+                }
+            }
+            if got.is_some() || now_ns() >= deadline || signals::stop_requested() {
+                break;
+            }
+            core::hint::spin_loop();
+        }
+
+        let mut status =
+            HalStatus { version: PROTOCOL_VERSION, seq: k, index, wakeup_ns: wake, ..HalStatus::default() };
+        match got {
+            Some(c) => {
+                let t_rx = now_ns();
+                ipc.record(t_rx.saturating_sub(t_pub));
+                compute.record(c.compute_ns);
+                status.ipc_ns = t_rx.saturating_sub(t_pub);
+                consecutive = 0;
+                if !(c.u.is_finite() && c.u.abs() <= rt.command_limit) {
+                    if !in_safe {
+                        fault(&mut faults, k, Cause::InvalidCommand, reaction_name(rt.safe_reaction));
+                        safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                        in_safe = true;
+                    }
+                } else {
+                    summary.push(k, c.e, c.u, c.d_hat, c.w_norm);
+                    if in_safe && valid {
+                        let rearmed = match rt.resume {
+                            Resume::Auto => true,
+                            Resume::Rearm => signals::take_rearm(),
+                        };
+                        if rearmed {
+                            let _ = hal.activate();
+                            fault(&mut faults, k, Cause::Resumed, "apply commands");
+                            in_safe = false;
+                        }
+                    }
+                    if !in_safe && hal.write(k, c.u).is_ok() {
+                        last_u = c.u;
+                        last_cmd_seq = c.seq;
+                        applied += 1;
+                    }
+                }
+            }
+            None => {
+                if lockstep {
+                    fault(&mut faults, k, Cause::Stalled, reaction_name(rt.safe_reaction));
+                    safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                    misses += 1;
+                    record_miss(&mut miss_runs, &mut miss_runs_dropped, k);
+                    last_seq = Some(k);
+                    break;
+                }
+                misses += 1;
+                consecutive += 1;
+                record_miss(&mut miss_runs, &mut miss_runs_dropped, k);
+                if consecutive <= rt.max_misses && !in_safe {
+                    let _ = hal.write(k, last_u);
+                    status.hal_flags |= hal_flags::COMMAND_HELD;
+                } else if !in_safe {
+                    fault(&mut faults, k, Cause::CommandsMissed, reaction_name(rt.safe_reaction));
+                    safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                    in_safe = true;
+                }
+            }
+        }
+        status.hal_flags |= state.hal_flags | if in_safe { hal_flags::SAFE_REACTION } else { 0 };
+        if in_safe && rt.resume == Resume::Rearm {
+            status.hal_flags |= hal_flags::AWAITING_REARM;
+        }
+        status.applied_u = if in_safe && rt.safe_reaction != SafeReaction::Hold { 0.0 } else { last_u };
+        status.command_seq = last_cmd_seq;
+        status.misses_total = misses;
+        status.consecutive_misses = consecutive;
+        status.faults = faults.len() as u32;
+        let _ = status_pub.send_copy(status);
+        last_seq = Some(k);
+        index += 1;
+        k += 1;
+    }
+    alloc_count::leave();
+    let elapsed = Duration::from_nanos(now_ns() - start_mono);
+    let _ = hal.safe_stop();
+    let _ = hal.deactivate();
+    done.store(true, Ordering::SeqCst);
+    let _ = watcher.join();
+
+    let dir = &args.role.out;
+    std::fs::create_dir_all(dir)?;
+    let log_path = dir.join("hal-latency.hlog");
+    afc_rt::latency::write_log(&log_path, started, elapsed, &[&wakeup, &ipc, &compute])
+        .with_context(|| format!("writing {}", log_path.display()))?;
+    let report = HalReport {
+        deployment: rt.deployment.clone(),
+        lockstep,
+        cycles: last_seq.map_or(0, |s| s + 1),
+        last_seq,
+        period_s: period,
+        deadline_misses: misses,
+        overrun_cycles: overruns,
+        miss_runs,
+        miss_runs_dropped,
+        faults,
+        faults_dropped,
+        commands_applied: applied,
+        summary: summary.finish(elapsed.as_secs_f64()),
+        wakeup: wakeup.stats(),
+        ipc: ipc.stats(),
+        compute: compute.stats(),
+        latency_log: log_path.display().to_string(),
+        sched_policy: policy,
+        sched_priority: prio,
+        rt_allocations: alloc_count::count(),
+        rt_pool_allocations: alloc_count::pooled(),
+        stopped_by_signal: signals::stop_signal(),
+    };
+    write_report(dir, "hal-report.json", &report)?;
+    Ok(())
+}
+
+fn record_miss(runs: &mut Vec<MissRun>, dropped: &mut u64, k: u64) {
+    if let Some(last) = runs.last_mut()
+        && last.first + last.count == k
+    {
+        last.count += 1;
+        return;
+    }
+    if runs.len() < runs.capacity() {
+        runs.push(MissRun { first: k, count: 1 });
+    } else {
+        *dropped += 1;
+    }
+}
+
+fn safe_reaction(hal: &mut SimHal, reaction: SafeReaction, last_u: f64) {
+    match reaction {
+        // Hold: keep the last good command, for a load that gravity pulls.
+        SafeReaction::Hold => {
+            let _ = hal.write(0, last_u);
+        }
+        SafeReaction::ZeroTorque | SafeReaction::QuickStop => {
+            let _ = hal.safe_stop();
+        }
+    }
+}
+
+/// Every 50 ms: which of the deployment's nodes are alive, and clean-up of dead ones.
+fn supervise(deployment: &str, flags: &AtomicU32, done: &AtomicBool) {
+    while !done.load(Ordering::SeqCst) {
+        if let Ok((alive, dead)) = afc_ipc::list_nodes(deployment) {
+            let mut f = 0;
+            if !alive.iter().any(|n| n == "afc-logger") {
+                f |= hal_flags::LOGGER_DEAD;
+            }
+            if !alive.iter().any(|n| n == "afc-controller") {
+                f |= hal_flags::CONTROLLER_DEAD;
+            }
+            flags.store(f, Ordering::Relaxed);
+            if !dead.is_empty() {
+                let _ = afc_ipc::clean_dead_nodes(deployment);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

@@ -1,0 +1,53 @@
+//! The real-time roles of `afc`, each its own process: `hal`, `controller`, `logger`, and `run`,
+//! which starts and supervises the three. They share the deployment's iceoryx2 services
+//! (`afc_ipc`), and each writes a JSON report into the run directory when it stops.
+
+pub mod controller;
+pub mod hal;
+pub mod logger;
+pub mod run;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+/// Arguments every role takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RoleArgs {
+    /// The configuration file (TOML).
+    pub config: PathBuf,
+    /// The run directory for reports and logs.
+    #[arg(long, default_value = "out/run")]
+    pub out: PathBuf,
+    /// Lockstep: no wall-clock period; the HAL waits for each command.
+    #[arg(long)]
+    pub lockstep: bool,
+}
+
+/// Tells the supervisor that this role is up (one line on stdout).
+pub fn ready(role: &str) {
+    println!("READY {role} {}", std::process::id());
+    let _ = std::io::stdout().flush();
+}
+
+/// Writes `value` as pretty JSON to `dir/name`, atomically (temp file, then rename).
+pub fn write_report(dir: &Path, name: &str, value: &impl Serialize) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join(name);
+    let tmp = dir.join(format!(".{name}.tmp"));
+    std::fs::write(&tmp, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path)?;
+    Ok(path)
+}
+
+/// Prints the preflight report and applies the real-time request, printing every warning.
+pub fn realtime_setup(role: &str, req: &afc_rt::setup::RtRequest) -> afc_rt::setup::RtOutcome {
+    let out = afc_rt::setup::apply(req);
+    for w in &out.warnings {
+        eprintln!("afc {role}: warning: {w}");
+    }
+    out
+}
