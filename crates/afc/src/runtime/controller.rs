@@ -31,6 +31,9 @@ pub struct ControllerReport {
     pub first_seq: Option<u64>,
     pub last_seq: Option<u64>,
     pub gaps: u64,
+    /// `[last answered, next answered]` around each gap in the samples answered (the first
+    /// 1024).
+    pub gap_list: Vec<[u64; 2]>,
     pub compute: Stats,
     pub rt_allocations: u64,
     pub rt_pool_allocations: u64,
@@ -65,6 +68,7 @@ pub fn run(args: RoleArgs) -> Result<()> {
     let (policy, prio) = afc_rt::setup::current_policy();
     let mut compute = Latency::new("compute");
     let (mut steps, mut gaps, mut index) = (0u64, 0u64, 0u64);
+    let mut gap_list: Vec<[u64; 2]> = Vec::with_capacity(1024);
     let (mut first_seq, mut last_seq): (Option<u64>, Option<u64>) = (None, None);
     let mut last_rx_ns = 0u64;
     let mut engage_seq = None::<u64>;
@@ -115,8 +119,11 @@ pub fn run(args: RoleArgs) -> Result<()> {
         let t0 = now_ns();
         let k = s.seq;
         if last_seq.is_none_or(|l| k != l + 1) {
-            if last_seq.is_some() {
+            if let Some(l) = last_seq {
                 gaps += 1;
+                if gap_list.len() < gap_list.capacity() {
+                    gap_list.push([l, k]);
+                }
             }
             ctrl.reset_s2();
             if rt.bumpless && engage_seq.is_none() {
@@ -168,6 +175,7 @@ pub fn run(args: RoleArgs) -> Result<()> {
         first_seq,
         last_seq,
         gaps,
+        gap_list,
         compute: compute.stats(),
         rt_allocations: alloc_count::count(),
         rt_pool_allocations: alloc_count::pooled(),

@@ -83,9 +83,14 @@ pub struct HalReport {
     pub overrun_cycles: u64,
     pub miss_runs: Vec<MissRun>,
     pub miss_runs_dropped: u64,
+    /// Cycles whose command arrived after its deadline (discarded; each of these cycles is a
+    /// miss). With the controller's own gaps, they account for every miss.
+    pub late_answers: Vec<u64>,
     pub faults: Vec<Fault>,
     pub faults_dropped: u64,
     pub commands_applied: u64,
+    /// Cycles during which the logger's node was dead or absent (a status flag, nothing more).
+    pub cycles_logger_dead: u64,
     pub summary: Summary,
     pub wakeup: Stats,
     pub ipc: Stats,
@@ -163,6 +168,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut compute = Latency::new("compute");
     let mut miss_runs: Vec<MissRun> = Vec::with_capacity(MAX_RECORDS);
     let mut faults: Vec<Fault> = Vec::with_capacity(MAX_RECORDS);
+    let mut late_answers: Vec<u64> = Vec::with_capacity(MAX_RECORDS);
     let (mut miss_runs_dropped, mut faults_dropped) = (0u64, 0u64);
     let mut summary = summary_builder_for(&cfg, cycles);
     let mut m = Measurement::default();
@@ -189,6 +195,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let _ = status_pub.update_connections();
     ready("hal");
     alloc_count::enter();
+    let mut logger_dead = 0u64;
     let mut k = 0u64;
     while k < cycles {
         if signals::stop_requested() {
@@ -217,6 +224,9 @@ pub fn run(args: HalArgs) -> Result<()> {
                 }
                 k += overdue;
             }
+        }
+        if flags_now & hal_flags::LOGGER_DEAD != 0 {
+            logger_dead += 1;
         }
         let read_ok = hal.read(k, &mut m).is_ok();
         let valid = read_ok && m.state().iter().all(|v| v.is_finite() && v.abs() <= rt.measurement_limit);
@@ -254,8 +264,13 @@ pub fn run(args: HalArgs) -> Result<()> {
         let mut got: Option<CommandSample> = None;
         loop {
             while let Ok(Some(s)) = cmd_sub.receive() {
-                if s.version == PROTOCOL_VERSION && s.seq == k {
+                if s.version != PROTOCOL_VERSION {
+                    continue;
+                }
+                if s.seq == k {
                     got = Some(*s);
+                } else if s.seq < k && late_answers.len() < late_answers.capacity() {
+                    late_answers.push(s.seq);
                 }
             }
             if got.is_some() || now_ns() >= deadline || signals::stop_requested() {
@@ -357,9 +372,11 @@ pub fn run(args: HalArgs) -> Result<()> {
         overrun_cycles: overruns,
         miss_runs,
         miss_runs_dropped,
+        late_answers,
         faults,
         faults_dropped,
         commands_applied: applied,
+        cycles_logger_dead: logger_dead,
         summary: summary.finish(elapsed.as_secs_f64()),
         wakeup: wakeup.stats(),
         ipc: ipc.stats(),

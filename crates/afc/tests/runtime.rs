@@ -1,0 +1,360 @@
+//! The runtime as deployed: `afc run` starting the real HAL, controller and logger processes
+//! over real iceoryx2 services, in lockstep and in real time, with faults injected by signals.
+//! Each test uses its own deployment name (and so its own iceoryx2 prefix), and they run one at
+//! a time (a lock here for `cargo test`, a test group in .config/nextest.toml for nextest).
+//! Assertions come from the HAL's own fault record and sequence numbers, never from wall time.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// A copy of a shipped config with its own deployment name and extra TOML appended.
+fn test_config(base: &str, name: &str, extra: &str) -> (PathBuf, PathBuf, String) {
+    let deployment = format!("t-{name}-{}", std::process::id());
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(root().join("configs").join(format!("{base}.toml"))).unwrap();
+    let cfg = dir.join("config.toml");
+    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n{extra}\n")).unwrap();
+    (cfg, dir.join("run"), deployment)
+}
+
+fn afc() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_afc"))
+}
+
+fn spawn_run(cfg: &Path, out: &Path, args: &[&str]) -> Child {
+    afc()
+        .arg("run")
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .arg("--json")
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(child: Child) -> Value {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "afc run failed: {stderr}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+}
+
+/// The pid of a role process started for `cfg`, found in /proc.
+fn pid_of(role: &str, cfg: &Path) -> Option<i32> {
+    let needle = format!("\0{role}\0{}\0", cfg.display());
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        if let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) {
+            let cmd = format!("\0{}", String::from_utf8_lossy(&cmd));
+            if cmd.contains(&needle) {
+                return Some(pid);
+            }
+        }
+    }
+    None
+}
+
+fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
+    let t = Instant::now();
+    loop {
+        if let Some(p) = pid_of(role, cfg) {
+            return p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "no {role} process appeared");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn signal(pid: i32, sig: i32) {
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill({pid}, {sig})");
+}
+
+/// The independent reader's view of an MCAP file (tools/mcap-summary, PyPI `mcap`). `None`
+/// where the reader is not installed, which fails under CI=true.
+fn mcap_summary(path: &Path, stream: bool) -> Option<Value> {
+    let mut cmd = Command::new("python3");
+    cmd.arg(root().join("tools/mcap-summary"));
+    if stream {
+        cmd.arg("--stream");
+    }
+    let out = cmd.arg(path).output().expect("python3");
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("is missing") && std::env::var("CI").as_deref() != Ok("true") {
+            eprintln!("skipping the independent MCAP check: {err} (.ci/run installs it)");
+            return None;
+        }
+        panic!("mcap-summary failed: {err}");
+    }
+    Some(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+fn u(v: &Value) -> u64 {
+    v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
+}
+
+fn miss_runs(hal: &Value) -> Vec<(u64, u64)> {
+    hal["miss_runs"].as_array().unwrap().iter().map(|r| (u(&r["first"]), u(&r["count"]))).collect()
+}
+
+fn faults(hal: &Value) -> Vec<(u64, String)> {
+    hal["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (u(&f["cycle"]), f["cause"].as_str().unwrap().to_string()))
+        .collect()
+}
+
+fn assert_clean(summary: &Value, deployment: &str) {
+    assert_eq!(summary["shm_left"], serde_json::json!([]), "iceoryx2 files left in /dev/shm");
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&format!("afc_{deployment}_")))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn lockstep_run_equals_the_simulator_exactly() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "lock", "");
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep"]));
+    let sim = afc().args(["sim", "--json", "--no-plots", "--out"]).arg(out.join("sim")).arg(&cfg).output().unwrap();
+    assert!(sim.status.success());
+    let sim: Value = serde_json::from_slice(&sim.stdout).unwrap();
+    for key in afc_config_metrics() {
+        assert_eq!(
+            run[key].as_f64().unwrap().to_bits(),
+            sim[key].as_f64().unwrap().to_bits(),
+            "{key}: run {} vs sim {}",
+            run[key],
+            sim[key]
+        );
+    }
+    assert_eq!(run["steps"], sim["steps"]);
+    assert_eq!(u(&run["cycles"]), 60000);
+    assert_eq!(u(&run["deadline_misses"]), 0);
+    assert_eq!(u(&run["rt_allocations"]), 0, "allocation on a real-time path");
+    let pids: Vec<u64> = ["hal", "controller", "logger"].iter().map(|r| u(&run["processes"][r]["pids"][0])).collect();
+    assert!(
+        pids[0] != pids[1] && pids[1] != pids[2] && pids[0] != pids[2] && !pids.contains(&(std::process::id() as u64))
+    );
+    assert_clean(&run, &deployment);
+}
+
+fn afc_config_metrics() -> Vec<&'static str> {
+    vec![
+        "max_abs_e",
+        "max_abs_e_after_transient",
+        "max_abs_e_tail",
+        "final_abs_e",
+        "max_abs_u",
+        "chattering_tv_per_s",
+        "final_d_hat",
+        "w_hat_norm",
+    ]
+}
+
+#[test]
+fn real_time_run_logs_every_sample() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "rt", "");
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "10"]));
+    let hal = read_json(&out.join("hal-report.json"));
+    assert_eq!(u(&run["cycles"]), 10000);
+    for m in ["wakeup", "ipc", "compute"] {
+        let l = &run["latency_us"][m];
+        assert!(u(&l["count"]) > 0 && l["p99_us"].as_f64().unwrap() >= l["p50_us"].as_f64().unwrap(), "{m}: {l}");
+    }
+    assert!(run["deadline_misses"].is_u64());
+    // Every sample the HAL published is in the file: the HAL's count and sequence numbers
+    // against the independent reader's.
+    assert_eq!(u(&run["samples_lost"]), 0);
+    let published = u(&hal["cycles"]) - u(&hal["overrun_cycles"]);
+    if let Some(m) = mcap_summary(Path::new(run["log_path"].as_str().unwrap()), false) {
+        for topic in ["/state", "/hal_status"] {
+            let t = &m["topics"][topic];
+            assert_eq!(u(&t["count"]), published, "{topic}: {t}");
+            assert_eq!(u(&t["index_missing"]), 0);
+            assert_eq!((u(&t["index_first"]), u(&t["index_last"])), (0, published - 1));
+            assert_eq!(u(&t["distinct_seqs"]), published);
+        }
+        let answered = u(&m["topics"]["/command"]["count"]);
+        assert_eq!(answered, u(&run["controllers"][0]["steps"]));
+    }
+    assert_eq!(u(&run["rt_allocations"]), 0);
+    assert_clean(&run, &deployment);
+}
+
+#[test]
+fn killed_controller_gets_the_safe_reaction_and_resumes_after_restart() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "kill", "");
+    let child = spawn_run(&cfg, &out, &["--duration", "6"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(wait_for_pid("controller", &cfg), libc::SIGKILL);
+    let run = finish(child);
+    let hal = read_json(&out.join("hal-report.json"));
+    assert_eq!(u(&run["processes"]["controller"]["restarts"]), 1, "{}", run["processes"]);
+    // The restarted controller's first answer.
+    let restarted = run["controllers"].as_array().unwrap().iter().map(|c| u(&c["first_seq"])).max().unwrap();
+    assert!(restarted > 0);
+    // The run of misses that the kill caused ends where the new controller's answers begin
+    // (its very first answer may itself come late, after that cycle's deadline).
+    let (first, count) = *miss_runs(&hal)
+        .iter()
+        .find(|(f, c)| *f < restarted && restarted <= f + c)
+        .expect("no miss run before the restart");
+    let max_misses = 3;
+    assert!(count > max_misses, "the kill caused only {count} misses");
+    // The safe reaction comes at the first miss past max_misses: within 3 periods.
+    let reaction = faults(&hal).into_iter().find(|(c, _)| *c >= first && *c < first + count).expect("no safe reaction");
+    assert!(reaction.1 == "commands_missed" || reaction.1 == "overrun", "{reaction:?}");
+    assert!(reaction.0 - first <= max_misses, "safe reaction at {} for misses from {first}", reaction.0);
+    // Then resumption with the restarted controller.
+    assert!(faults(&hal).iter().any(|(c, cause)| cause == "resumed" && *c >= restarted), "{:?}", faults(&hal));
+}
+
+#[test]
+fn stopped_controller_misses_equal_the_gap_in_answers() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "stop", "");
+    let child = spawn_run(&cfg, &out, &["--duration", "5"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1500));
+    let ctrl = wait_for_pid("controller", &cfg);
+    signal(ctrl, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(20));
+    signal(ctrl, libc::SIGCONT);
+    let run = finish(child);
+    let hal = read_json(&out.join("hal-report.json"));
+    let c = &run["controllers"][0];
+    let gaps: Vec<[u64; 2]> = serde_json::from_value(c["gap_list"].clone()).unwrap();
+    let late: Vec<u64> = serde_json::from_value(hal["late_answers"].clone()).unwrap();
+    // The stop left a gap of about 20 periods in the samples the controller answered (the
+    // machine's own scheduling noise may leave others).
+    let [last, next] = *gaps.iter().max_by_key(|g| g[1] - g[0]).expect("the stop left no gap");
+    assert!(next - last > 10, "longest gap {last}..{next} is shorter than the stop");
+    // The HAL's miss count equals the gaps in the answered sequence numbers (the cycles
+    // before the first answer, between answers and after the last), plus the answers that came
+    // after their deadline, which the HAL records. Two independent records, one identity.
+    let unanswered = u(&c["first_seq"])
+        + gaps.iter().map(|g| g[1] - g[0] - 1).sum::<u64>()
+        + (u(&hal["cycles"]) - 1 - u(&c["last_seq"]));
+    assert_eq!(
+        u(&hal["deadline_misses"]),
+        unanswered + late.len() as u64,
+        "unanswered {unanswered}, late {}",
+        late.len()
+    );
+    let (first, count) = miss_runs(&hal).into_iter().find(|(f, _)| *f == last + 1).expect("no HAL miss run at the gap");
+    assert!(count >= next - last - 1, "HAL miss run {first}+{count} shorter than the gap {last}..{next}");
+    // The loop recovered: commands applied again after the gap, to the end.
+    assert!(faults(&hal).iter().any(|(c, cause)| cause == "resumed" && *c >= next), "{:?}", faults(&hal));
+    assert_eq!(u(&hal["last_seq"]), 4999);
+}
+
+#[test]
+fn stopped_logger_never_stalls_the_loop_and_counts_its_losses() {
+    let _g = serial();
+    // A small logger buffer, so that 200 ms of a stopped logger overflows it.
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "logstop", "[ipc]\nlogger_buffer = 64\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "4"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1500));
+    let logger = wait_for_pid("logger", &cfg);
+    signal(logger, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(200));
+    signal(logger, libc::SIGCONT);
+    let run = finish(child);
+    let hal = read_json(&out.join("hal-report.json"));
+    // A publisher blocked by the logger would stall the HAL for the whole 200 ms: a run of
+    // ~200 overdue cycles. None may come anywhere near that.
+    let longest = miss_runs(&hal).iter().map(|r| r.1).max().unwrap_or(0);
+    assert!(longest < 150, "the HAL stalled for {longest} cycles");
+    assert_eq!(u(&hal["last_seq"]), 3999);
+    // The logger's own count of what it lost equals what is missing from its file.
+    let lost = u(&run["samples_lost"]);
+    assert!(lost > 0, "the stop did not overflow the logger's buffer");
+    let published = u(&hal["cycles"]) - u(&hal["overrun_cycles"]);
+    let answered: u64 = run["controllers"].as_array().unwrap().iter().map(|c| u(&c["steps"])).sum();
+    if let Some(m) = mcap_summary(Path::new(run["log_path"].as_str().unwrap()), false) {
+        let in_file: u64 = ["/state", "/hal_status", "/command"].iter().map(|t| u(&m["topics"][t]["count"])).sum();
+        assert_eq!(lost, 2 * published + answered - in_file, "lost {lost}, file {in_file}");
+        assert_eq!(u(&run["samples_logged"]), in_file);
+    }
+}
+
+#[test]
+fn killed_logger_leaves_the_loop_running_and_a_readable_log() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "logkill", "[supervisor]\nrestart_logger = \"never\"\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "4"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(2000));
+    signal(wait_for_pid("logger", &cfg), libc::SIGKILL);
+    let out_json = child.wait_with_output().unwrap();
+    assert!(out_json.status.success(), "{}", String::from_utf8_lossy(&out_json.stderr));
+    let hal = read_json(&out.join("hal-report.json"));
+    assert_eq!(u(&hal["last_seq"]), 3999, "the loop did not run to the end");
+    assert!(u(&hal["cycles_logger_dead"]) > 0, "the HAL never flagged the dead logger");
+    let log = out.join("afc.mcap");
+    let ours = afc_mcap::read_messages(&std::fs::read(&log).unwrap()).unwrap();
+    assert!(ours.len() >= 1000, "only {} messages survived", ours.len());
+    if let Some(m) = mcap_summary(&log, true) {
+        assert_eq!(m["complete"], false, "a killed logger cannot have finished its file");
+        let n: u64 = m["topics"].as_object().unwrap().values().map(|t| u(&t["count"])).sum();
+        assert_eq!(n, ours.len() as u64, "the independent reader and ours disagree");
+        for t in m["topics"].as_object().unwrap().values() {
+            assert_eq!(u(&t["index_missing"]), 0);
+        }
+    }
+}
+
+#[test]
+fn broken_config_fails_clearly_and_leaves_no_process() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "broken", "");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("gamma1 = 30.0", "gamma1 = -30.0");
+    std::fs::write(&cfg, text).unwrap();
+    let res = afc().arg("run").arg(&cfg).arg("--out").arg(&out).output().unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("controller.gamma1: must be a finite number > 0"), "{err}");
+    for role in ["hal", "controller", "logger"] {
+        assert_eq!(pid_of(role, &cfg), None, "a {role} process was left behind");
+    }
+    assert!(
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .all(|e| !e.file_name().to_string_lossy().starts_with(&format!("afc_{deployment}_")))
+    );
+}
