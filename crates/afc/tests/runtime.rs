@@ -358,3 +358,45 @@ fn broken_config_fails_clearly_and_leaves_no_process() {
             .all(|e| !e.file_name().to_string_lossy().starts_with(&format!("afc_{deployment}_")))
     );
 }
+
+#[test]
+fn out_of_range_commands_get_the_safe_reaction() {
+    let _g = serial();
+    // Example 1 needs about 10 N m on its plateau: a 5 N m command limit is broken early.
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "limit", "[hal]\ncommand_limit = 5.0\nresume = \"rearm\"\n");
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "5"]));
+    let hal = read_json(&out.join("hal-report.json"));
+    let f = faults(&hal);
+    assert_eq!(f.first().map(|x| x.1.as_str()), Some("invalid_command"), "{f:?}");
+    // resume = "rearm": no operator re-armed it, so it never resumed.
+    assert!(f.iter().all(|x| x.1 != "resumed"), "{f:?}");
+    assert!(u(&run["commands_applied"]) < u(&run["cycles"]));
+}
+
+fn command_messages(log: &Path) -> Vec<Value> {
+    afc_mcap::read_messages(&std::fs::read(log).unwrap())
+        .unwrap()
+        .into_iter()
+        .filter(|m| m.0 == 1)
+        .map(|m| serde_json::from_slice(&m.3).unwrap())
+        .collect()
+}
+
+#[test]
+fn bumpless_engagement_starts_from_the_measured_state() {
+    let _g = serial();
+    let extra = "[engage]\nbumpless = true\nramp = 0.2\n";
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "bump", extra);
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("initial_state = [0.0, 0.0]\n\n[reference]", "initial_state = [0.4, 0.0]\n\n[reference]");
+    std::fs::write(&cfg, text).unwrap();
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "1"]));
+    let cmds = command_messages(Path::new(run["log_path"].as_str().unwrap()));
+    assert_eq!(cmds[0]["seq"], 0);
+    // The reference starts where the pendulum is, so there is no initial error, and the
+    // command ramps in from zero over 0.2 s.
+    assert_eq!(cmds[0]["e"].as_f64(), Some(0.0), "{}", cmds[0]);
+    assert_eq!(cmds[0]["u"].as_f64(), Some(0.0));
+    assert!((cmds[0]["yd"].as_f64().unwrap() - 0.4).abs() < 1e-12);
+    let u100 = cmds[100]["u"].as_f64().unwrap();
+    assert!(u100.abs() > 0.0 && cmds[300]["seq"] == 300);
+}
