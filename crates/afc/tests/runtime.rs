@@ -387,7 +387,9 @@ fn bumpless_engagement_starts_from_the_measured_state() {
     let _g = serial();
     let extra = "[engage]\nbumpless = true\nramp = 0.2\n";
     let (cfg, out, _) = test_config("ex1-pendulum-thm2", "bump", extra);
-    let text = std::fs::read_to_string(&cfg).unwrap().replace("initial_state = [0.0, 0.0]\n\n[reference]", "initial_state = [0.4, 0.0]\n\n[reference]");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("initial_state = [0.0, 0.0]\n\n[reference]", "initial_state = [0.4, 0.0]\n\n[reference]");
     std::fs::write(&cfg, text).unwrap();
     let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "1"]));
     let cmds = command_messages(Path::new(run["log_path"].as_str().unwrap()));
