@@ -274,8 +274,13 @@ fn stopped_controller_misses_equal_the_gap_in_answers() {
         "unanswered {unanswered}, late {}",
         late.len()
     );
-    let (first, count) = miss_runs(&hal).into_iter().find(|(f, _)| *f == last + 1).expect("no HAL miss run at the gap");
-    assert!(count >= next - last - 1, "HAL miss run {first}+{count} shorter than the gap {last}..{next}");
+    // The stop's gap lies inside one run of HAL misses (which may start earlier, where the last
+    // answer before the stop was itself late).
+    let (first, count) = miss_runs(&hal)
+        .into_iter()
+        .find(|(f, c)| *f <= last + 1 && last + 1 < f + c)
+        .expect("no HAL miss run at the gap");
+    assert!(first + count >= next, "HAL miss run {first}+{count} ends before the gap {last}..{next}");
     // The loop recovered: commands applied again after the gap, to the end.
     assert!(faults(&hal).iter().any(|(c, cause)| cause == "resumed" && *c >= next), "{:?}", faults(&hal));
     assert_eq!(u(&hal["last_seq"]), 4999);

@@ -352,6 +352,17 @@ pub fn run(args: HalArgs) -> Result<()> {
     }
     alloc_count::leave();
     let elapsed = Duration::from_nanos(now_ns() - start_mono);
+    // An answer to the last cycle that came after its deadline is still in flight: collect it,
+    // so every miss is accounted for.
+    let until = now_ns() + 20_000_000;
+    while now_ns() < until {
+        while let Ok(Some(s)) = cmd_sub.receive() {
+            if s.version == PROTOCOL_VERSION && last_seq.is_some_and(|l| s.seq <= l) {
+                late_answers.push(s.seq);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let _ = hal.safe_stop();
     let _ = hal.deactivate();
     done.store(true, Ordering::SeqCst);
