@@ -158,6 +158,10 @@ pub struct RuntimeConfig {
     pub ready_timeout: f64,
     pub bumpless: bool,
     pub ramp: f64,
+    /// Where the controller keeps a snapshot of its adaptive state (relative paths: to the run
+    /// directory), and how often it is written.
+    pub snapshot: Option<PathBuf>,
+    pub snapshot_interval: f64,
 }
 
 /// A validated configuration.
@@ -564,6 +568,9 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
     if !(e.ramp >= 0.0) {
         return Err(err("engage.ramp", format!("must be >= 0 s, got {}", e.ramp)));
     }
+    if !(file.snapshot.interval > 0.0) {
+        return Err(err("snapshot.interval", format!("must be > 0 s, got {}", file.snapshot.interval)));
+    }
     Ok(RuntimeConfig {
         deployment,
         hal_backend: h.backend.clone(),
@@ -593,5 +600,7 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         ready_timeout: s.ready_timeout,
         bumpless: e.bumpless,
         ramp: e.ramp,
+        snapshot: file.snapshot.path.as_ref().map(PathBuf::from),
+        snapshot_interval: file.snapshot.interval,
     })
 }

@@ -27,6 +27,21 @@ pub struct File {
     pub supervisor: Supervisor,
     #[serde(default)]
     pub engage: Engage,
+    #[serde(default)]
+    pub snapshot: Snapshot,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Snapshot {
+    pub path: Option<String>,
+    pub interval: f64,
+}
+
+impl Default for Snapshot {
+    fn default() -> Self {
+        Snapshot { path: None, interval: 1.0 }
+    }
 }
 
 #[derive(Debug, Deserialize, Default)]

@@ -215,7 +215,8 @@ fn real_time_run_logs_every_sample() {
 #[test]
 fn killed_controller_gets_the_safe_reaction_and_resumes_after_restart() {
     let _g = serial();
-    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "kill", "");
+    let (cfg, out, _) =
+        test_config("ex1-pendulum-thm2", "kill", "[snapshot]\npath = \"adaptive-state.json\"\ninterval = 0.2\n");
     let child = spawn_run(&cfg, &out, &["--duration", "6"]);
     wait_for_pid("hal", &cfg);
     std::thread::sleep(Duration::from_millis(1500));
@@ -240,6 +241,32 @@ fn killed_controller_gets_the_safe_reaction_and_resumes_after_restart() {
     assert!(reaction.0 - first <= max_misses, "safe reaction at {} for misses from {first}", reaction.0);
     // Then resumption with the restarted controller.
     assert!(faults(&hal).iter().any(|(c, cause)| cause == "resumed" && *c >= restarted), "{:?}", faults(&hal));
+    // With a snapshot configured, the restarted controller took its weights and D_hat from it
+    // (written at most 0.2 s before the kill; the killed one wrote no report).
+    let restarted_report =
+        run["controllers"].as_array().unwrap().iter().find(|c| u(&c["first_seq"]) == restarted).unwrap();
+    let snap = u(&restarted_report["restored_from_snapshot"]);
+    assert!(snap > 0 && snap < first, "snapshot of cycle {snap}, kill at {first}");
+}
+
+#[test]
+fn sigint_stops_the_deployment_cleanly() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "int", "");
+    let child = spawn_run(&cfg, &out, &["--duration", "60"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1000));
+    signal(child.id() as i32, libc::SIGINT);
+    let run = finish(child);
+    let hal = read_json(&out.join("hal-report.json"));
+    // Stopped early, by the supervisor's SIGTERM, with every report written.
+    assert!(u(&run["cycles"]) < 60000 && u(&run["cycles"]) > 0);
+    assert_eq!(hal["stopped_by_signal"], libc::SIGTERM);
+    assert!(run["log_path"].is_string());
+    for role in ["hal", "controller", "logger"] {
+        assert_eq!(pid_of(role, &cfg), None, "the {role} process is still running");
+    }
+    assert_clean(&run, &deployment);
 }
 
 #[test]

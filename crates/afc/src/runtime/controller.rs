@@ -11,6 +11,9 @@
 //! example a restarted logger); the connections are made before the loop starts, but one made
 //! mid-run shows in the report's `rt_allocations`.
 
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use afc_config::{Config, Wait};
@@ -24,10 +27,90 @@ use serde::Serialize;
 
 use super::{RoleArgs, ready, realtime_setup, write_report};
 
+/// The adaptive state, shared with the snapshot thread through a sequence lock: the loop only
+/// stores atomics (no lock, no allocation); the reader retries until it sees a whole update.
+#[derive(Debug)]
+struct SharedState {
+    version: AtomicU64,
+    seq: AtomicU64,
+    words: [AtomicU64; afcmac::WEIGHTS + 1],
+}
+
+impl SharedState {
+    fn new() -> Self {
+        SharedState {
+            version: AtomicU64::new(0),
+            seq: AtomicU64::new(u64::MAX),
+            words: core::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+    fn store(&self, seq: u64, w: &[f64; afcmac::WEIGHTS], d_hat: f64) {
+        self.version.fetch_add(1, Ordering::AcqRel);
+        for (a, v) in self.words.iter().zip(w.iter().chain(core::iter::once(&d_hat))) {
+            a.store(v.to_bits(), Ordering::Relaxed);
+        }
+        self.seq.store(seq, Ordering::Relaxed);
+        self.version.fetch_add(1, Ordering::AcqRel);
+    }
+    fn load(&self) -> Option<(u64, [f64; afcmac::WEIGHTS], f64)> {
+        for _ in 0..1000 {
+            let v1 = self.version.load(Ordering::Acquire);
+            if v1 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let words: Vec<f64> = self.words.iter().map(|a| f64::from_bits(a.load(Ordering::Relaxed))).collect();
+            let seq = self.seq.load(Ordering::Relaxed);
+            std::sync::atomic::fence(Ordering::Acquire);
+            if self.version.load(Ordering::Acquire) == v1 {
+                if seq == u64::MAX {
+                    return None;
+                }
+                let w = core::array::from_fn(|i| words[i]);
+                return Some((seq, w, words[afcmac::WEIGHTS]));
+            }
+        }
+        None
+    }
+}
+
+#[derive(Debug, Serialize, serde::Deserialize)]
+struct Snapshot {
+    seq: u64,
+    d_hat: f64,
+    w: Vec<f64>,
+}
+
+fn write_snapshot(path: &Path, shared: &SharedState) {
+    if let Some((seq, w, d_hat)) = shared.load() {
+        let snap = Snapshot { seq, d_hat, w: w.to_vec() };
+        let tmp = path.with_extension("tmp");
+        if std::fs::write(&tmp, serde_json::to_string(&snap).unwrap_or_default()).is_ok() {
+            let _ = std::fs::rename(&tmp, path);
+        }
+    }
+}
+
+/// Loads a snapshot if there is a valid one; says why not otherwise.
+fn read_snapshot(path: &Path) -> Result<Option<Snapshot>, String> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
+    };
+    let s: Snapshot = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    if s.w.len() != afcmac::WEIGHTS || s.w.iter().any(|v| !v.is_finite()) || !(s.d_hat.is_finite() && s.d_hat > 0.0) {
+        return Err(format!("{}: not a valid adaptive state (12 finite weights, D_hat > 0)", path.display()));
+    }
+    Ok(Some(s))
+}
+
 #[derive(Debug, Serialize)]
 pub struct ControllerReport {
     pub pid: u32,
     pub steps: u64,
+    /// The cycle of the snapshot the adaptive state was restored from, if one was.
+    pub restored_from_snapshot: Option<u64>,
     pub first_seq: Option<u64>,
     pub last_seq: Option<u64>,
     pub gaps: u64,
@@ -50,6 +133,39 @@ pub fn run(args: RoleArgs) -> Result<()> {
     let mut ctrl = cfg.build_controller();
     let mut reference = cfg.build_reference();
     let n = ctrl.order();
+
+    // The adaptive state restarts from the configured initial values, or from a snapshot.
+    let snapshot_path: Option<PathBuf> =
+        rt.snapshot.as_ref().map(|p| if p.is_absolute() { p.clone() } else { args.out.join(p) });
+    let mut restored = None;
+    if let Some(p) = &snapshot_path {
+        match read_snapshot(p) {
+            Ok(Some(s)) => {
+                let w = core::array::from_fn(|i| s.w[i]);
+                if ctrl.set_adaptive_state(&w, s.d_hat) {
+                    restored = Some(s.seq);
+                    eprintln!("afc controller: adaptive state restored from {} (cycle {})", p.display(), s.seq);
+                }
+            }
+            Ok(None) => {}
+            Err(e) => eprintln!("afc controller: warning: snapshot ignored, starting from the initial values: {e}"),
+        }
+    }
+    let shared = Arc::new(SharedState::new());
+    let stop_writer = Arc::new(AtomicBool::new(false));
+    let writer = snapshot_path.clone().map(|p| {
+        let (shared, stop) = (shared.clone(), stop_writer.clone());
+        let every = Duration::from_secs_f64(rt.snapshot_interval);
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::SeqCst) {
+                let t = std::time::Instant::now();
+                while t.elapsed() < every && !stop.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                write_snapshot(&p, &shared);
+            }
+        })
+    });
 
     let node = afc_ipc::node(&rt.deployment, "controller")?;
     let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
@@ -164,14 +280,22 @@ pub fn run(args: RoleArgs) -> Result<()> {
             t_mono_ns: now_ns(),
         };
         let _ = cmd_pub.send_copy(cmd);
+        if writer.is_some() {
+            shared.store(k, ctrl.weights(), ctrl.d_hat());
+        }
         index += 1;
         steps += 1;
         last_seq = Some(k);
     }
     alloc_count::leave();
+    stop_writer.store(true, Ordering::SeqCst);
+    if let Some(w) = writer {
+        let _ = w.join();
+    }
     let report = ControllerReport {
         pid: std::process::id(),
         steps,
+        restored_from_snapshot: restored,
         first_seq,
         last_seq,
         gaps,
