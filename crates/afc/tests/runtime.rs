@@ -148,7 +148,7 @@ fn lockstep_run_equals_the_simulator_exactly() {
     let sim = afc().args(["sim", "--json", "--no-plots", "--out"]).arg(out.join("sim")).arg(&cfg).output().unwrap();
     assert!(sim.status.success());
     let sim: Value = serde_json::from_slice(&sim.stdout).unwrap();
-    for key in afc_config_metrics() {
+    for &key in afc_config::METRICS {
         assert_eq!(
             run[key].as_f64().unwrap().to_bits(),
             sim[key].as_f64().unwrap().to_bits(),
@@ -166,19 +166,6 @@ fn lockstep_run_equals_the_simulator_exactly() {
         pids[0] != pids[1] && pids[1] != pids[2] && pids[0] != pids[2] && !pids.contains(&(std::process::id() as u64))
     );
     assert_clean(&run, &deployment);
-}
-
-fn afc_config_metrics() -> Vec<&'static str> {
-    vec![
-        "max_abs_e",
-        "max_abs_e_after_transient",
-        "max_abs_e_tail",
-        "final_abs_e",
-        "max_abs_u",
-        "chattering_tv_per_s",
-        "final_d_hat",
-        "w_hat_norm",
-    ]
 }
 
 #[test]
