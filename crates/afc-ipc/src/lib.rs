@@ -195,13 +195,24 @@ pub fn check_deployment_name(name: &str) -> Result<(), IpcError> {
 }
 
 /// The iceoryx2 configuration of a deployment: iceoryx2's compiled-in defaults (no config file
-/// is read) with the file prefix `afc_<deployment>_`.
+/// is read) with the file prefix `afc_<deployment>_` and a directory of the user's own for
+/// iceoryx2's node and service records, `/tmp/afc-iceoryx2-<uid>` (iceoryx2's default
+/// `/tmp/iceoryx2` is shared by all users: whoever creates it first owns it).
 pub fn iceoryx_config(deployment: &str) -> Result<Config, IpcError> {
     check_deployment_name(deployment)?;
     let mut cfg = Config::default();
     let prefix = format!("afc_{deployment}_");
     cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| ioerr("file prefix", e))?;
+    // Safety: geteuid cannot fail.
+    let uid = unsafe { libc_geteuid() };
+    let root = format!("/tmp/afc-iceoryx2-{uid}");
+    cfg.global.set_root_path(&Path::new(root.as_bytes()).map_err(|e| ioerr("root path", e))?);
     Ok(cfg)
+}
+
+unsafe extern "C" {
+    #[link_name = "geteuid"]
+    fn libc_geteuid() -> u32;
 }
 
 /// A node of a deployment. iceoryx2's own signal handling is off: the roles install theirs.
