@@ -162,6 +162,19 @@ pub struct RuntimeConfig {
     /// directory), and how often it is written.
     pub snapshot: Option<PathBuf>,
     pub snapshot_interval: f64,
+    pub latency: LatencyBudget,
+}
+
+/// The timing budget `afc latency audit` checks (each bound optional), and its block length.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LatencyBudget {
+    pub end_to_end_p99_us: Option<f64>,
+    pub end_to_end_max_us: Option<f64>,
+    pub wakeup_p99_us: Option<f64>,
+    /// Deadline misses per cycle.
+    pub miss_rate: Option<f64>,
+    /// Periods per interleaved block of floor and pipeline.
+    pub floor_block: u64,
 }
 
 /// A validated configuration.
@@ -568,6 +581,22 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
     if !(e.ramp >= 0.0) {
         return Err(err("engage.ramp", format!("must be >= 0 s, got {}", e.ramp)));
     }
+    let lat = &file.latency;
+    for (key, v) in [
+        ("latency.budget_end_to_end_p99_us", lat.budget_end_to_end_p99_us),
+        ("latency.budget_end_to_end_max_us", lat.budget_end_to_end_max_us),
+        ("latency.budget_wakeup_p99_us", lat.budget_wakeup_p99_us),
+        ("latency.budget_miss_rate", lat.budget_miss_rate),
+    ] {
+        if let Some(v) = v
+            && !(v >= 0.0)
+        {
+            return Err(err(key, format!("must be >= 0, got {v}")));
+        }
+    }
+    if lat.floor_block == Some(0) {
+        return Err(err("latency.floor_block", "must be at least 1 period".into()));
+    }
     if !(file.snapshot.interval > 0.0) {
         return Err(err("snapshot.interval", format!("must be > 0 s, got {}", file.snapshot.interval)));
     }
@@ -602,5 +631,12 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         ramp: e.ramp,
         snapshot: file.snapshot.path.as_ref().map(PathBuf::from),
         snapshot_interval: file.snapshot.interval,
+        latency: LatencyBudget {
+            end_to_end_p99_us: lat.budget_end_to_end_p99_us,
+            end_to_end_max_us: lat.budget_end_to_end_max_us,
+            wakeup_p99_us: lat.budget_wakeup_p99_us,
+            miss_rate: lat.budget_miss_rate,
+            floor_block: lat.floor_block.unwrap_or(1000),
+        },
     })
 }

@@ -29,6 +29,18 @@ pub struct File {
     pub engage: Engage,
     #[serde(default)]
     pub snapshot: Snapshot,
+    #[serde(default)]
+    pub latency: Latency,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Latency {
+    pub budget_end_to_end_p99_us: Option<f64>,
+    pub budget_end_to_end_max_us: Option<f64>,
+    pub budget_wakeup_p99_us: Option<f64>,
+    pub budget_miss_rate: Option<f64>,
+    pub floor_block: Option<u64>,
 }
 
 #[derive(Debug, Deserialize)]

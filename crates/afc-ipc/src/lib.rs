@@ -18,7 +18,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
 
 /// Bumped on every change of a payload's layout or meaning.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Capacity of the state vector (the controller supports orders up to this).
 pub const MAX_STATE: usize = 8;
 
@@ -30,8 +30,8 @@ pub mod hal_flags {
     pub const LOCKSTEP: u32 = 1 << 1;
     /// The safe reaction is active: commands are not applied.
     pub const SAFE_REACTION: u32 = 1 << 2;
-    /// The HAL woke after this cycle's deadline had passed: the cycles in between were skipped
-    /// (each counted as a miss) and the last command was held through them.
+    /// The HAL woke after a deadline had passed: the cycles before this one were skipped (each
+    /// counted as a miss) and the last command was held through them.
     pub const OVERRUN: u32 = 1 << 8;
     /// This cycle's command missed its deadline; the last command was held.
     pub const COMMAND_HELD: u32 = 1 << 3;
@@ -105,6 +105,8 @@ pub struct CommandSample {
     pub index: u64,
     /// Time spent in the control step (reference and AFCMAC), ns.
     pub compute_ns: u64,
+    /// CLOCK_MONOTONIC when the controller received the state sample, ns.
+    pub t_rx_mono_ns: u64,
     /// CLOCK_MONOTONIC when the command was published, ns.
     pub t_mono_ns: u64,
 }
@@ -127,6 +129,7 @@ impl Default for CommandSample {
             w_norm: 0.0,
             index: 0,
             compute_ns: 0,
+            t_rx_mono_ns: 0,
             t_mono_ns: 0,
         }
     }
@@ -380,7 +383,7 @@ mod tests {
     #[test]
     fn payloads_have_a_fixed_layout() {
         assert_eq!(core::mem::size_of::<StateSample>(), 4 + 4 + 8 + 8 + 4 + 4 + 8 + 8 * MAX_STATE);
-        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8 + 8);
+        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8 + 8 + 8);
         assert_eq!(core::mem::size_of::<HalStatus>(), 4 + 4 + 8 + 8 + 8 + 8 + 8 + 4 + 4 + 8 + 8);
         assert_eq!(StateSample::default().version, PROTOCOL_VERSION);
     }

@@ -61,11 +61,14 @@ enum Command {
     /// The HAL process: owns the period, reads the plant, publishes the state, applies commands.
     Hal(runtime::hal::HalArgs),
     /// The controller process: answers each state sample with an AFCMAC command.
-    Controller(runtime::RoleArgs),
+    Controller(runtime::controller::ControllerArgs),
     /// The logger process: writes every service to an MCAP file (and optionally CSV).
     Logger(runtime::logger::LoggerArgs),
     /// Print what this machine offers a real-time loop.
     Preflight,
+    /// Timing audits: the machine's floor against the real pipeline, budgets, histogram logs.
+    #[command(subcommand)]
+    Latency(afc_latency::LatencyCommand),
 }
 
 fn main() -> ExitCode {
@@ -79,6 +82,10 @@ fn main() -> ExitCode {
         Command::Hal(a) => runtime::hal::run(a),
         Command::Controller(a) => runtime::controller::run(a),
         Command::Logger(a) => runtime::logger::run(a),
+        Command::Latency(c) => match afc_latency::run(c) {
+            Ok(code) => return code,
+            Err(e) => Err(e),
+        },
         Command::Preflight => {
             print!("{}", afc_rt::preflight::report(Some(80)));
             Ok(())

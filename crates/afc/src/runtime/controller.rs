@@ -124,7 +124,30 @@ pub struct ControllerReport {
     pub sched_priority: i32,
 }
 
-pub fn run(args: RoleArgs) -> Result<()> {
+/// The controller's arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ControllerArgs {
+    #[command(flatten)]
+    pub role: RoleArgs,
+    /// Test only: stall for PERIODS sample periods before answering every EVERY-th sample
+    /// (samples EVERY-1, 2 EVERY-1, ...), so a timing audit can be checked against known events.
+    #[arg(long, value_name = "EVERY:PERIODS", hide = true)]
+    pub inject_stall: Option<String>,
+}
+
+/// Parses `EVERY:PERIODS`.
+pub fn parse_stall(s: &str) -> Result<(u64, u64)> {
+    let (a, b) = s.split_once(':').context("--inject-stall takes EVERY:PERIODS")?;
+    let (every, periods): (u64, u64) = (a.parse()?, b.parse()?);
+    if every < 2 || periods == 0 {
+        anyhow::bail!("--inject-stall: EVERY must be at least 2 and PERIODS at least 1");
+    }
+    Ok((every, periods))
+}
+
+pub fn run(cargs: ControllerArgs) -> Result<()> {
+    let args = cargs.role;
+    let stall = cargs.inject_stall.as_deref().map(parse_stall).transpose()?;
     signals::install();
     let cfg = Config::load(&args.config)?;
     let rt = &cfg.runtime;
@@ -221,6 +244,7 @@ pub fn run(args: RoleArgs) -> Result<()> {
             }
         };
         let Some(s) = sample else { continue };
+        let t_rx = now_ns();
         // Start-up ends with the first sample: connecting to the HAL's publisher (which
         // iceoryx2 does on the first receive) allocates; nothing after that may.
         if first_seq.is_none() {
@@ -232,8 +256,13 @@ pub fn run(args: RoleArgs) -> Result<()> {
         if s.version != PROTOCOL_VERSION {
             continue;
         }
-        let t0 = now_ns();
         let k = s.seq;
+        if let Some((every, periods)) = stall
+            && k % every == every - 1
+        {
+            sleep_until_ns(now_ns() + periods * period_ns);
+        }
+        let t0 = now_ns();
         if last_seq.is_none_or(|l| k != l + 1) {
             if let Some(l) = last_seq {
                 gaps += 1;
@@ -277,6 +306,7 @@ pub fn run(args: RoleArgs) -> Result<()> {
             w_norm: out.w_norm,
             index,
             compute_ns,
+            t_rx_mono_ns: t_rx,
             t_mono_ns: now_ns(),
         };
         let _ = cmd_pub.send_copy(cmd);

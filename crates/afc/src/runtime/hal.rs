@@ -34,6 +34,11 @@ pub struct HalArgs {
     /// Cycles to run [default: the config's run length].
     #[arg(long)]
     pub cycles: Option<u64>,
+    /// Timing audits: alternate blocks of this many periods of the pipeline with as many of a
+    /// bare clock_nanosleep loop (the machine's floor), so both see the same machine. The
+    /// pipeline's cycles stay consecutive; 0 turns it off.
+    #[arg(long, default_value_t = 0)]
+    pub floor_block: u64,
 }
 
 /// Why the HAL made its safe reaction (or stopped).
@@ -93,8 +98,23 @@ pub struct HalReport {
     pub cycles_logger_dead: u64,
     pub summary: Summary,
     pub wakeup: Stats,
+    /// State published to command received, minus the controller's compute time.
     pub ipc: Stats,
     pub compute: Stats,
+    /// State published to the controller's receipt.
+    pub state_to_controller: Stats,
+    /// Command published to the HAL's receipt.
+    pub command_back: Stats,
+    /// The cycle's due time to the command's receipt, late answers included.
+    pub end_to_end: Stats,
+    /// Wake-up latency of the bare loop in the floor blocks (audits only).
+    pub floor_wakeup: Stats,
+    /// Pipeline cycles the HAL executed (cycles minus the skipped overdue ones).
+    pub pipeline_ticks: u64,
+    /// Late wake-ups that made the HAL skip cycles (each is also a wake-up sample).
+    pub overrun_events: u64,
+    pub floor_ticks: u64,
+    pub floor_block: u64,
     pub latency_log: String,
     pub sched_policy: String,
     pub sched_priority: i32,
@@ -166,6 +186,14 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut wakeup = Latency::new("wakeup");
     let mut ipc = Latency::new("ipc");
     let mut compute = Latency::new("compute");
+    let mut to_ctrl = Latency::new("state_to_controller");
+    let mut back = Latency::new("command_back");
+    let mut e2e = Latency::new("end_to_end");
+    let mut floor = Latency::new("floor_wakeup");
+    let (mut pipeline_ticks, mut floor_ticks, mut tick, mut overrun_events) = (0u64, 0u64, 0u64, 0u64);
+    // Due times of the last cycles, for the end-to-end latency of late answers.
+    let mut due_of = [0u64; 64];
+    let floor_block = if lockstep { 0 } else { args.floor_block };
     let mut miss_runs: Vec<MissRun> = Vec::with_capacity(MAX_RECORDS);
     let mut faults: Vec<Fault> = Vec::with_capacity(MAX_RECORDS);
     let mut late_answers: Vec<u64> = Vec::with_capacity(MAX_RECORDS);
@@ -196,26 +224,39 @@ pub fn run(args: HalArgs) -> Result<()> {
     ready("hal");
     alloc_count::enter();
     let mut logger_dead = 0u64;
+    let mut after_overrun = false;
     let mut k = 0u64;
     while k < cycles {
         if signals::stop_requested() {
             break;
         }
-        let wake = if lockstep { 0 } else { clock.wait(k) };
+        if floor_block > 0 && (tick / floor_block) % 2 == 1 {
+            // A floor tick: the bare loop, nothing else.
+            let wake = clock.wait(tick);
+            floor.record(wake);
+            floor_ticks += 1;
+            tick += 1 + wake / period_ns;
+            continue;
+        }
+        let wake = if lockstep { 0 } else { clock.wait(tick) };
         let mut flags_now = base_flags | flags.load(Ordering::Relaxed);
+        if after_overrun && !lockstep {
+            flags_now |= hal_flags::OVERRUN;
+        }
         if !lockstep {
             wakeup.record(wake);
             // Woken after this cycle's deadline: the cycles that are already over are skipped.
-            // The plant ran through them with the last command held, so each is a miss.
+            // The plant ran through them with the last command held, so each is a miss; the
+            // loop then waits for the first cycle whose deadline is still ahead.
             let overdue =
-                (wake.saturating_sub(deadline_ns) / period_ns + u64::from(wake > deadline_ns)).min(cycles - k - 1);
+                (wake.saturating_sub(deadline_ns) / period_ns + u64::from(wake > deadline_ns)).min(cycles - k);
             if overdue > 0 {
-                flags_now |= hal_flags::OVERRUN;
                 for j in k..k + overdue {
                     record_miss(&mut miss_runs, &mut miss_runs_dropped, j);
                 }
                 misses += overdue;
                 overruns += overdue;
+                overrun_events += 1;
                 consecutive = consecutive.saturating_add(overdue as u32);
                 if consecutive > rt.max_misses && !in_safe {
                     fault(&mut faults, k + overdue - 1, Cause::Overrun, reaction_name(rt.safe_reaction));
@@ -223,8 +264,13 @@ pub fn run(args: HalArgs) -> Result<()> {
                     in_safe = true;
                 }
                 k += overdue;
+                tick += overdue;
+                after_overrun = true;
+                continue;
             }
         }
+        pipeline_ticks += 1;
+        after_overrun = false;
         if flags_now & hal_flags::LOGGER_DEAD != 0 {
             logger_dead += 1;
         }
@@ -258,7 +304,9 @@ pub fn run(args: HalArgs) -> Result<()> {
             let _ = notifier.notify();
         }
         let t_pub = now_ns();
-        let deadline = if lockstep { t_pub + stall_ns } else { clock.due_ns(k) + deadline_ns };
+        let due = if lockstep { t_pub } else { clock.due_ns(tick) };
+        due_of[(k % 64) as usize] = due;
+        let deadline = if lockstep { t_pub + stall_ns } else { due + deadline_ns };
 
         // Wait for this cycle's command; older ones (late answers) are discarded.
         let mut got: Option<CommandSample> = None;
@@ -269,8 +317,15 @@ pub fn run(args: HalArgs) -> Result<()> {
                 }
                 if s.seq == k {
                     got = Some(*s);
-                } else if s.seq < k && late_answers.len() < late_answers.capacity() {
-                    late_answers.push(s.seq);
+                } else if s.seq < k {
+                    if late_answers.len() < late_answers.capacity() {
+                        late_answers.push(s.seq);
+                    }
+                    // To its publication: the HAL reads a late answer only at its next cycle,
+                    // which may be a floor block later.
+                    if k - s.seq < 64 && !lockstep {
+                        e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % 64) as usize]));
+                    }
                 }
             }
             if got.is_some() || now_ns() >= deadline || signals::stop_requested() {
@@ -284,8 +339,11 @@ pub fn run(args: HalArgs) -> Result<()> {
         match got {
             Some(c) => {
                 let t_rx = now_ns();
-                ipc.record(t_rx.saturating_sub(t_pub));
+                ipc.record(t_rx.saturating_sub(t_pub).saturating_sub(c.compute_ns));
                 compute.record(c.compute_ns);
+                to_ctrl.record(c.t_rx_mono_ns.saturating_sub(state.t_mono_ns));
+                back.record(t_rx.saturating_sub(c.t_mono_ns));
+                e2e.record(t_rx.saturating_sub(due));
                 status.ipc_ns = t_rx.saturating_sub(t_pub);
                 consecutive = 0;
                 if !(c.u.is_finite() && c.u.abs() <= rt.command_limit) {
@@ -349,6 +407,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         last_seq = Some(k);
         index += 1;
         k += 1;
+        tick += 1;
     }
     alloc_count::leave();
     let elapsed = Duration::from_nanos(now_ns() - start_mono);
@@ -359,6 +418,9 @@ pub fn run(args: HalArgs) -> Result<()> {
         while let Ok(Some(s)) = cmd_sub.receive() {
             if s.version == PROTOCOL_VERSION && last_seq.is_some_and(|l| s.seq <= l) {
                 late_answers.push(s.seq);
+                if k - s.seq < 64 && !lockstep {
+                    e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % 64) as usize]));
+                }
             }
         }
         std::thread::sleep(Duration::from_millis(1));
@@ -371,7 +433,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let dir = &args.role.out;
     std::fs::create_dir_all(dir)?;
     let log_path = dir.join("hal-latency.hlog");
-    afc_rt::latency::write_log(&log_path, started, elapsed, &[&wakeup, &ipc, &compute])
+    afc_rt::latency::write_log(&log_path, started, elapsed, &[&wakeup, &ipc, &compute, &to_ctrl, &back, &e2e, &floor])
         .with_context(|| format!("writing {}", log_path.display()))?;
     let report = HalReport {
         deployment: rt.deployment.clone(),
@@ -392,6 +454,14 @@ pub fn run(args: HalArgs) -> Result<()> {
         wakeup: wakeup.stats(),
         ipc: ipc.stats(),
         compute: compute.stats(),
+        state_to_controller: to_ctrl.stats(),
+        command_back: back.stats(),
+        end_to_end: e2e.stats(),
+        floor_wakeup: floor.stats(),
+        pipeline_ticks,
+        overrun_events,
+        floor_ticks,
+        floor_block,
         latency_log: log_path.display().to_string(),
         sched_policy: policy,
         sched_priority: prio,

@@ -31,6 +31,13 @@ pub struct RunArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Timing audits: interleave blocks of N periods of the machine's floor with the pipeline
+    /// (passed to the HAL).
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub floor_block: u64,
+    /// Test only: passed to the controller (see `afc controller --help`).
+    #[arg(long, hide = true)]
+    pub inject_stall: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,6 +73,8 @@ struct Launcher {
     lockstep: bool,
     cycles: u64,
     ready_timeout: Duration,
+    floor_block: u64,
+    inject_stall: Option<String>,
 }
 
 impl Launcher {
@@ -78,11 +87,19 @@ impl Launcher {
         match role {
             Role::Hal => {
                 cmd.arg("--cycles").arg(self.cycles.to_string());
+                if self.floor_block > 0 {
+                    cmd.arg("--floor-block").arg(self.floor_block.to_string());
+                }
+            }
+            Role::Controller => {
+                if let Some(s) = &self.inject_stall {
+                    cmd.arg("--inject-stall").arg(s);
+                }
             }
             Role::Logger if attempt > 0 => {
                 cmd.arg("--file").arg(format!("afc-{attempt}.mcap"));
             }
-            _ => {}
+            Role::Logger => {}
         }
         cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit());
         let mut child = cmd.spawn().with_context(|| format!("starting the {} process", role.name()))?;
@@ -193,7 +210,12 @@ pub fn run(args: RunArgs) -> Result<()> {
         lockstep: args.lockstep,
         cycles,
         ready_timeout: Duration::from_secs_f64(rt.ready_timeout),
+        floor_block: args.floor_block,
+        inject_stall: args.inject_stall.clone(),
     };
+    if let Some(s) = &args.inject_stall {
+        super::controller::parse_stall(s)?;
+    }
 
     let mut procs: Vec<Proc> = Vec::new();
     let started = (|| -> Result<()> {
@@ -319,7 +341,14 @@ fn collect(
     }
     v.insert(
         "latency_us".into(),
-        serde_json::json!({ "wakeup": hal["wakeup"], "ipc": hal["ipc"], "compute": hal["compute"] }),
+        serde_json::json!({
+            "wakeup": hal["wakeup"],
+            "ipc": hal["ipc"],
+            "compute": hal["compute"],
+            "state_to_controller": hal["state_to_controller"],
+            "command_back": hal["command_back"],
+            "end_to_end": hal["end_to_end"],
+        }),
     );
     v.insert("latency_log".into(), hal["latency_log"].clone());
     v.insert("samples_logged".into(), sum("samples_logged").into());
@@ -359,10 +388,10 @@ fn print_human(s: &Value) {
     );
     println!("  max |u| {:.4}, chattering {:.3} /s", f("max_abs_u"), f("chattering_tv_per_s"));
     println!("  deadline misses {}, faults {}", s["deadline_misses"], s["faults"].as_array().map_or(0, |a| a.len()));
-    for m in ["wakeup", "ipc", "compute"] {
+    for m in ["wakeup", "ipc", "compute", "end_to_end"] {
         let l = &s["latency_us"][m];
         println!(
-            "  {m:<8} p50 {:>8.2} us  p99 {:>8.2} us  p99.9 {:>8.2} us  max {:>8.2} us  (n = {})",
+            "  {m:<10} p50 {:>8.2} us  p99 {:>8.2} us  p99.9 {:>8.2} us  max {:>8.2} us  (n = {})",
             l["p50_us"].as_f64().unwrap_or(0.0),
             l["p99_us"].as_f64().unwrap_or(0.0),
             l["p999_us"].as_f64().unwrap_or(0.0),
