@@ -550,8 +550,10 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         return Err(err("hal.stall_timeout", format!("must be > 0 s, got {}", h.stall_timeout)));
     }
     let i = &file.ipc;
-    if !(i.poll_lead >= 0.0 && i.poll_lead < run.sample_period) {
-        return Err(err("ipc.poll_lead", format!("must be in [0, sample_period), got {}", i.poll_lead)));
+    // Default: 200 us, or a fifth of the period where that is shorter.
+    let poll_lead = i.poll_lead.unwrap_or((0.2 * run.sample_period).min(0.0002));
+    if !(poll_lead >= 0.0 && poll_lead < run.sample_period) {
+        return Err(err("ipc.poll_lead", format!("must be in [0, sample_period), got {poll_lead}")));
     }
     if !(16..=1 << 20).contains(&i.logger_buffer) {
         return Err(err("ipc.logger_buffer", format!("must be in 16..=1048576 samples, got {}", i.logger_buffer)));
@@ -611,7 +613,7 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         measurement_limit: limit("hal.measurement_limit", h.measurement_limit)?,
         stall_timeout: h.stall_timeout,
         wait: i.wait,
-        poll_lead: i.poll_lead,
+        poll_lead,
         logger_buffer: i.logger_buffer,
         hal_priority: rt.hal_priority,
         controller_priority: rt.controller_priority,

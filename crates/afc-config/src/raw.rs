@@ -116,13 +116,13 @@ pub enum Wait {
 #[serde(deny_unknown_fields, default)]
 pub struct Ipc {
     pub wait: Wait,
-    pub poll_lead: f64,
+    pub poll_lead: Option<f64>,
     pub logger_buffer: usize,
 }
 
 impl Default for Ipc {
     fn default() -> Self {
-        Ipc { wait: Wait::Poll, poll_lead: 0.0002, logger_buffer: 16384 }
+        Ipc { wait: Wait::Poll, poll_lead: None, logger_buffer: 16384 }
     }
 }
 

@@ -45,7 +45,7 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
-    /// Reproduce the paper: run its setups (configs/ex*.toml unless configs are named), write
+    /// Reproduce the paper: run its eight setups (unless configs are named), write
     /// each run's files and print the table of the paper's numbers against ours.
     Reproduce {
         configs: Vec<PathBuf>,

@@ -91,20 +91,11 @@ fn sig(v: f64) -> String {
     format!("{v:.digits$}")
 }
 
-/// The paper's setups: configs/ex*.toml, in name order.
+/// The paper's setups: configs/NAME.toml for each of the paper's runs.
 fn paper_configs(dir: &Path) -> Result<Vec<PathBuf>> {
-    let entries = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {} (run from the repository's top, or name the configs)", dir.display()))?;
-    let mut v: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension().is_some_and(|e| e == "toml")
-                && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ex"))
-        })
-        .collect();
-    v.sort();
-    if v.is_empty() {
-        bail!("no configs/ex*.toml found in {}", dir.display());
+    let v: Vec<PathBuf> = afc_config::PAPER_RUNS.iter().map(|n| dir.join(format!("{n}.toml"))).collect();
+    if let Some(missing) = v.iter().find(|p| !p.exists()) {
+        bail!("{} not found (run from the repository's top, or name the configs)", missing.display());
     }
     Ok(v)
 }

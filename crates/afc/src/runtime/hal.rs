@@ -101,6 +101,8 @@ pub struct HalReport {
     /// State published to command received, minus the controller's compute time.
     pub ipc: Stats,
     pub compute: Stats,
+    /// State published to command received (the round trip, compute included).
+    pub round_trip: Stats,
     /// State published to the controller's receipt.
     pub state_to_controller: Stats,
     /// Command published to the HAL's receipt.
@@ -187,6 +189,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut ipc = Latency::new("ipc");
     let mut compute = Latency::new("compute");
     let mut to_ctrl = Latency::new("state_to_controller");
+    let mut rtt = Latency::new("round_trip");
     let mut back = Latency::new("command_back");
     let mut e2e = Latency::new("end_to_end");
     let mut floor = Latency::new("floor_wakeup");
@@ -341,6 +344,7 @@ pub fn run(args: HalArgs) -> Result<()> {
                 let t_rx = now_ns();
                 ipc.record(t_rx.saturating_sub(t_pub).saturating_sub(c.compute_ns));
                 compute.record(c.compute_ns);
+                rtt.record(t_rx.saturating_sub(t_pub));
                 to_ctrl.record(c.t_rx_mono_ns.saturating_sub(state.t_mono_ns));
                 back.record(t_rx.saturating_sub(c.t_mono_ns));
                 e2e.record(t_rx.saturating_sub(due));
@@ -433,8 +437,13 @@ pub fn run(args: HalArgs) -> Result<()> {
     let dir = &args.role.out;
     std::fs::create_dir_all(dir)?;
     let log_path = dir.join("hal-latency.hlog");
-    afc_rt::latency::write_log(&log_path, started, elapsed, &[&wakeup, &ipc, &compute, &to_ctrl, &back, &e2e, &floor])
-        .with_context(|| format!("writing {}", log_path.display()))?;
+    afc_rt::latency::write_log(
+        &log_path,
+        started,
+        elapsed,
+        &[&wakeup, &ipc, &compute, &rtt, &to_ctrl, &back, &e2e, &floor],
+    )
+    .with_context(|| format!("writing {}", log_path.display()))?;
     let report = HalReport {
         deployment: rt.deployment.clone(),
         lockstep,
@@ -454,6 +463,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         wakeup: wakeup.stats(),
         ipc: ipc.stats(),
         compute: compute.stats(),
+        round_trip: rtt.stats(),
         state_to_controller: to_ctrl.stats(),
         command_back: back.stats(),
         end_to_end: e2e.stats(),

@@ -345,6 +345,7 @@ fn collect(
             "wakeup": hal["wakeup"],
             "ipc": hal["ipc"],
             "compute": hal["compute"],
+            "round_trip": hal["round_trip"],
             "state_to_controller": hal["state_to_controller"],
             "command_back": hal["command_back"],
             "end_to_end": hal["end_to_end"],
