@@ -150,6 +150,14 @@ pub struct RuntimeConfig {
     pub mcap: bool,
     pub csv: bool,
     pub chunk_messages: usize,
+    /// Start a new MCAP file when the current one reaches this size.
+    pub rotate_bytes: Option<u64>,
+    /// Start a new MCAP file after this many seconds.
+    pub rotate_seconds: Option<f64>,
+    /// Files kept (the oldest are deleted beyond it); 0 keeps them all.
+    pub keep_files: u32,
+    /// The logger stops writing (loudly) when the file system has less free space than this.
+    pub min_free_bytes: u64,
     pub restart_hal: Restart,
     pub restart_controller: Restart,
     pub restart_logger: Restart,
@@ -572,6 +580,14 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
     if l.chunk_messages == 0 {
         return Err(err("logger.chunk_messages", "must be at least 1".into()));
     }
+    if l.rotate_bytes.is_some_and(|b| b < 4096) {
+        return Err(err("logger.rotate_bytes", format!("must be at least 4096, got {}", l.rotate_bytes.unwrap_or(0))));
+    }
+    if let Some(t) = l.rotate_seconds
+        && !(t > 0.0)
+    {
+        return Err(err("logger.rotate_seconds", format!("must be > 0 s, got {t}")));
+    }
     let s = &file.supervisor;
     if !(s.restart_delay >= 0.0) {
         return Err(err("supervisor.restart_delay", format!("must be >= 0 s, got {}", s.restart_delay)));
@@ -623,6 +639,10 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         mcap: l.mcap,
         csv: l.csv,
         chunk_messages: l.chunk_messages,
+        rotate_bytes: l.rotate_bytes,
+        rotate_seconds: l.rotate_seconds,
+        keep_files: l.keep_files,
+        min_free_bytes: l.min_free_bytes,
         restart_hal: s.restart_hal,
         restart_controller: s.restart_controller,
         restart_logger: s.restart_logger,

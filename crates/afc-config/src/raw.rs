@@ -154,11 +154,23 @@ pub struct Logger {
     pub mcap: bool,
     pub csv: bool,
     pub chunk_messages: usize,
+    pub rotate_bytes: Option<u64>,
+    pub rotate_seconds: Option<f64>,
+    pub keep_files: u32,
+    pub min_free_bytes: u64,
 }
 
 impl Default for Logger {
     fn default() -> Self {
-        Logger { mcap: true, csv: false, chunk_messages: 1000 }
+        Logger {
+            mcap: true,
+            csv: false,
+            chunk_messages: 1000,
+            rotate_bytes: None,
+            rotate_seconds: None,
+            keep_files: 0,
+            min_free_bytes: 256 << 20,
+        }
     }
 }
 

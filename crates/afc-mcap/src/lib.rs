@@ -238,6 +238,11 @@ impl Writer {
         self.messages
     }
 
+    /// Bytes written to the file so far (complete chunks and records).
+    pub fn bytes_written(&self) -> u64 {
+        self.offset
+    }
+
     /// Writes the last chunk, the data end, the summary and the footer.
     pub fn finish(mut self) -> io::Result<()> {
         self.flush_chunk()?;

@@ -421,3 +421,31 @@ fn bumpless_engagement_starts_from_the_measured_state() {
     let u100 = cmds[100]["u"].as_f64().unwrap();
     assert!(u100.abs() > 0.0 && cmds[300]["seq"] == 300);
 }
+
+#[test]
+fn rotation_splits_the_log_into_files_that_together_hold_every_sample() {
+    let _g = serial();
+    let extra = "[logger]\nrotate_bytes = 65536\nchunk_messages = 50\n";
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "rotate", extra);
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "3"]));
+    let hal = read_json(&out.join("hal-report.json"));
+    let files: Vec<String> = serde_json::from_value(run["log_paths"].clone()).unwrap();
+    assert!(files.len() >= 3, "only {} files", files.len());
+    assert_eq!(u(&run["samples_lost"]), 0);
+    let mut states = Vec::new();
+    for f in &files {
+        assert!(std::fs::metadata(f).unwrap().len() < 65536 + 64 * 1024, "{f} is far past the limit");
+        let msgs = afc_mcap::read_messages(&std::fs::read(f).unwrap()).unwrap();
+        states.extend(
+            msgs.iter()
+                .filter(|m| m.0 == 0)
+                .map(|m| serde_json::from_slice::<Value>(&m.3).unwrap()["index"].as_u64().unwrap()),
+        );
+        if let Some(m) = mcap_summary(Path::new(f), false) {
+            assert_eq!(m["complete"], true, "{f} was not finished");
+        }
+    }
+    // Together: every state sample the HAL published, each once, in order.
+    let published = u(&hal["cycles"]) - u(&hal["overrun_cycles"]);
+    assert_eq!(states, (0..published).collect::<Vec<u64>>());
+}

@@ -42,7 +42,14 @@ pub struct TopicCount {
 #[derive(Debug, Serialize)]
 pub struct LoggerReport {
     pub pid: u32,
+    /// The first file of this logger.
     pub log_path: String,
+    /// Every file it wrote, in order (more than one with rotation; rotated-out files excluded).
+    pub log_files: Vec<String>,
+    /// Whether it stopped writing because the file system ran short of space.
+    pub disk_full: bool,
+    /// Samples received but not written after that.
+    pub not_written_disk_full: u64,
     pub samples_logged: u64,
     pub samples_lost: u64,
     pub state: TopicCount,
@@ -144,6 +151,142 @@ const STATE_SCHEMA: &str = r#"{"title":"afc.State","type":"object","properties":
 const COMMAND_SCHEMA: &str = r#"{"title":"afc.Command","type":"object","properties":{"seq":{"type":"integer"},"index":{"type":"integer"},"flags":{"type":"integer"},"compute_ns":{"type":"integer"},"u":{"type":"number"},"u_fcmac":{"type":"number"},"u_r":{"type":"number"},"d_hat":{"type":"number"},"e":{"type":"number"},"e_s":{"type":"number"},"s1":{"type":"number"},"s2":{"type":"number"},"yd":{"type":"number"},"w_hat_norm":{"type":"number"}}}"#;
 const STATUS_SCHEMA: &str = r#"{"title":"afc.HalStatus","type":"object","properties":{"seq":{"type":"integer"},"hal_flags":{"type":"integer"},"command_seq":{"type":"integer"},"misses_total":{"type":"integer"},"consecutive_misses":{"type":"integer"},"faults":{"type":"integer"},"wakeup_ns":{"type":"integer"},"ipc_ns":{"type":"integer"},"applied_u":{"type":"number"}}}"#;
 
+/// The MCAP files of a logger: rotation by size or time, a bounded number kept, and a stop
+/// before the disk fills.
+struct LogFiles {
+    dir: PathBuf,
+    stem: String,
+    rotate_bytes: Option<u64>,
+    rotate_after: Option<Duration>,
+    keep: usize,
+    chunk: usize,
+    min_free: u64,
+    writer: Option<afc_mcap::Writer>,
+    channels: [u16; 3],
+    opened: std::time::Instant,
+    next_index: u32,
+    files: Vec<PathBuf>,
+    disk_full: bool,
+    not_written: u64,
+    since_check: u32,
+}
+
+/// Free bytes for unprivileged users on the file system of `dir`.
+fn free_bytes(dir: &std::path::Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    let mut st: libc::statvfs = unsafe { core::mem::zeroed() };
+    // Safety: a valid path and out-pointer.
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+impl LogFiles {
+    fn open(dir: &std::path::Path, stem: &str, rt: &afc_config::RuntimeConfig) -> Result<LogFiles> {
+        let mut l = LogFiles {
+            dir: dir.into(),
+            stem: stem.into(),
+            rotate_bytes: rt.rotate_bytes,
+            rotate_after: rt.rotate_seconds.map(Duration::from_secs_f64),
+            keep: rt.keep_files as usize,
+            chunk: rt.chunk_messages,
+            min_free: rt.min_free_bytes,
+            writer: None,
+            channels: [0; 3],
+            opened: std::time::Instant::now(),
+            next_index: 0,
+            files: Vec::new(),
+            disk_full: false,
+            not_written: 0,
+            since_check: 0,
+        };
+        l.check_disk();
+        if !l.disk_full {
+            l.next()?;
+        }
+        Ok(l)
+    }
+
+    fn rotating(&self) -> bool {
+        self.rotate_bytes.is_some() || self.rotate_after.is_some()
+    }
+
+    /// Finishes the current file and starts the next one.
+    fn next(&mut self) -> Result<()> {
+        if let Some(w) = self.writer.take() {
+            w.finish().context("finishing an MCAP file")?;
+        }
+        let name = if self.rotating() {
+            format!("{}-{:04}.mcap", self.stem, self.next_index)
+        } else {
+            format!("{}.mcap", self.stem)
+        };
+        self.next_index += 1;
+        let path = self.dir.join(name);
+        let mut w = afc_mcap::Writer::create(&path, "", "afc logger", self.chunk)
+            .with_context(|| format!("creating {}", path.display()))?;
+        let s1 = w.add_schema("afc.State", "jsonschema", STATE_SCHEMA.as_bytes())?;
+        let s2 = w.add_schema("afc.Command", "jsonschema", COMMAND_SCHEMA.as_bytes())?;
+        let s3 = w.add_schema("afc.HalStatus", "jsonschema", STATUS_SCHEMA.as_bytes())?;
+        self.channels = [
+            w.add_channel(s1, "/state", "json")?,
+            w.add_channel(s2, "/command", "json")?,
+            w.add_channel(s3, "/hal_status", "json")?,
+        ];
+        self.writer = Some(w);
+        self.opened = std::time::Instant::now();
+        self.files.push(path);
+        // Keep only the newest `keep` files.
+        while self.keep > 0 && self.files.len() > self.keep {
+            let old = self.files.remove(0);
+            let _ = std::fs::remove_file(&old);
+        }
+        Ok(())
+    }
+
+    fn check_disk(&mut self) {
+        if let Some(free) = free_bytes(&self.dir)
+            && free < self.min_free
+            && !self.disk_full
+        {
+            self.disk_full = true;
+            eprintln!(
+                "afc logger: ERROR: only {free} bytes free in {} (logger.min_free_bytes = {}): logging STOPPED; the control loop is unaffected",
+                self.dir.display(),
+                self.min_free
+            );
+            if let Some(w) = self.writer.take() {
+                let _ = w.finish();
+            }
+        }
+    }
+
+    fn write(&mut self, topic: usize, seq: u32, t: u64, data: &[u8]) -> Result<()> {
+        self.since_check += 1;
+        if self.since_check >= 1000 {
+            self.since_check = 0;
+            self.check_disk();
+        }
+        let Some(w) = self.writer.as_mut() else {
+            self.not_written += 1;
+            return Ok(());
+        };
+        w.write(self.channels[topic], seq, t, t, data)?;
+        let due = self.rotate_bytes.is_some_and(|b| w.bytes_written() >= b)
+            || self.rotate_after.is_some_and(|d| self.opened.elapsed() >= d);
+        if due {
+            self.next()?;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<(Vec<PathBuf>, bool, u64)> {
+        if let Some(w) = self.writer.take() {
+            w.finish().context("finishing an MCAP file")?;
+        }
+        Ok((self.files, self.disk_full, self.not_written))
+    }
+}
+
 fn realtime_offset_ns() -> u64 {
     let mono = afc_rt::clock::now_ns();
     let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos() as u64;
@@ -166,21 +309,8 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         services.status.subscriber_builder().buffer_size(rt.logger_buffer).create().context("status subscriber")?;
 
     let name = args.file.clone().unwrap_or_else(|| "afc.mcap".into());
-    let path: PathBuf = dir.join(&name);
-    let mut mcap = if rt.mcap {
-        let mut w = afc_mcap::Writer::create(&path, "", "afc logger", rt.chunk_messages)
-            .with_context(|| format!("creating {}", path.display()))?;
-        let s1 = w.add_schema("afc.State", "jsonschema", STATE_SCHEMA.as_bytes())?;
-        let s2 = w.add_schema("afc.Command", "jsonschema", COMMAND_SCHEMA.as_bytes())?;
-        let s3 = w.add_schema("afc.HalStatus", "jsonschema", STATUS_SCHEMA.as_bytes())?;
-        let c1 = w.add_channel(s1, "/state", "json")?;
-        let c2 = w.add_channel(s2, "/command", "json")?;
-        let c3 = w.add_channel(s3, "/hal_status", "json")?;
-        Some((w, [c1, c2, c3]))
-    } else {
-        None
-    };
     let stem = name.trim_end_matches(".mcap").to_string();
+    let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt)?) } else { None };
     let mut csv = if rt.csv {
         let open = |topic: &str, header: &str| -> Result<BufWriter<File>> {
             let p = dir.join(format!("{stem}-{topic}.csv"));
@@ -209,8 +339,8 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         while let Ok(Some(s)) = state_sub.receive() {
             any = true;
             count(&mut st, s.index);
-            if let Some((w, ch)) = mcap.as_mut() {
-                w.write(ch[0], s.seq as u32, offset + s.t_mono_ns, offset + s.t_mono_ns, state_json(&s).as_bytes())?;
+            if let Some(m) = mcap.as_mut() {
+                m.write(0, s.seq as u32, offset + s.t_mono_ns, state_json(&s).as_bytes())?;
             }
             if let Some(c) = csv.as_mut() {
                 writeln!(c[0], "{},{},{},{},{},{}", s.seq, s.t_mono_ns, s.hal_flags, s.x[0], s.x[1], s.x[2])?;
@@ -219,8 +349,8 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         while let Ok(Some(c)) = cmd_sub.receive() {
             any = true;
             count(&mut cm, c.index);
-            if let Some((w, ch)) = mcap.as_mut() {
-                w.write(ch[1], c.seq as u32, offset + c.t_mono_ns, offset + c.t_mono_ns, command_json(&c).as_bytes())?;
+            if let Some(m) = mcap.as_mut() {
+                m.write(1, c.seq as u32, offset + c.t_mono_ns, command_json(&c).as_bytes())?;
             }
             if let Some(f) = csv.as_mut() {
                 writeln!(
@@ -247,8 +377,8 @@ pub fn run(args: LoggerArgs) -> Result<()> {
             any = true;
             count(&mut hs, s.index);
             let t = offset + afc_rt::clock::now_ns();
-            if let Some((w, ch)) = mcap.as_mut() {
-                w.write(ch[2], s.seq as u32, t, t, status_json(&s).as_bytes())?;
+            if let Some(m) = mcap.as_mut() {
+                m.write(2, s.seq as u32, t, status_json(&s).as_bytes())?;
             }
             if let Some(f) = csv.as_mut() {
                 writeln!(
@@ -279,9 +409,10 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         }
     }
     let logged = st.logged + cm.logged + hs.logged;
-    if let Some((w, _)) = mcap {
-        w.finish().with_context(|| format!("finishing {}", path.display()))?;
-    }
+    let (files, disk_full, not_written) = match mcap {
+        Some(m) => m.finish()?,
+        None => (Vec::new(), false, 0),
+    };
     if let Some(files) = csv {
         for mut f in files {
             f.flush()?;
@@ -289,7 +420,10 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     }
     let report = LoggerReport {
         pid: std::process::id(),
-        log_path: path.display().to_string(),
+        log_path: files.first().map(|p| p.display().to_string()).unwrap_or_default(),
+        log_files: files.iter().map(|p| p.display().to_string()).collect(),
+        disk_full,
+        not_written_disk_full: not_written,
         samples_logged: logged,
         samples_lost: st.lost + cm.lost + hs.lost,
         state: st,

@@ -325,7 +325,8 @@ fn collect(
         }
     }
     let sum = |key: &str| loggers.iter().filter_map(|l| l[key].as_u64()).sum::<u64>();
-    let logs: Vec<Value> = loggers.iter().map(|l| l["log_path"].clone()).collect();
+    let logs: Vec<Value> =
+        loggers.iter().flat_map(|l| l["log_files"].as_array().cloned().unwrap_or_default()).collect();
     let mut v = serde_json::Map::new();
     v.insert("deployment".into(), deployment.into());
     v.insert("lockstep".into(), lockstep.into());
@@ -356,6 +357,7 @@ fn collect(
     v.insert("samples_lost".into(), sum("samples_lost").into());
     v.insert("log_path".into(), logs.first().cloned().unwrap_or(Value::Null));
     v.insert("log_paths".into(), logs.into());
+    v.insert("log_disk_full".into(), loggers.iter().any(|l| l["disk_full"] == true).into());
     let rt_alloc = hal["rt_allocations"].as_u64().unwrap_or(0)
         + controllers.iter().filter_map(|c| c["rt_allocations"].as_u64()).sum::<u64>();
     v.insert("rt_allocations".into(), rt_alloc.into());
