@@ -222,12 +222,35 @@ unsafe extern "C" {
 pub fn node(deployment: &str, role: &str) -> Result<Node<ipc::Service>, IpcError> {
     let cfg = iceoryx_config(deployment)?;
     let name: NodeName = format!("afc-{role}").as_str().try_into().map_err(|e| ioerr("node name", e))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .config(&cfg)
         .name(&name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| ioerr(format!("creating node afc-{role}"), e))
+        .map_err(|e| ioerr(format!("creating node afc-{role}"), e))?;
+    make_private(deployment);
+    Ok(node)
+}
+
+/// Restricts the deployment's shared-memory files that this user owns to 0600. iceoryx2 makes
+/// its data segments 0600 already, but its node counter (the global management segment) 0666.
+pub fn make_private(deployment: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // Safety: geteuid cannot fail.
+    let me = unsafe { libc_geteuid() };
+    let prefix = format!("afc_{deployment}_");
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return };
+    for e in dir.flatten() {
+        if !e.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        if let Ok(m) = e.metadata()
+            && m.uid() == me
+            && m.mode() & 0o077 != 0
+        {
+            let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
 }
 
 /// The definition every side uses for the deployment's services.
@@ -374,6 +397,25 @@ pub fn shm_files(deployment: &str) -> Vec<String> {
                 .collect()
         })
         .unwrap_or_default()
+}
+
+/// The deployment's shared-memory files that other users could open (any group or other
+/// permission bit, or another owner), as `name mode owner`. Empty is what least privilege wants;
+/// iceoryx2 creates its files 0600 and the roles run with umask 077.
+pub fn shm_not_private(deployment: &str) -> Vec<String> {
+    use std::os::unix::fs::MetadataExt;
+    // Safety: geteuid cannot fail.
+    let me = unsafe { libc_geteuid() };
+    let prefix = format!("afc_{deployment}_");
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return Vec::new() };
+    dir.filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .filter_map(|e| {
+            let m = e.metadata().ok()?;
+            (m.mode() & 0o077 != 0 || m.uid() != me)
+                .then(|| format!("{} {:o} uid {}", e.file_name().to_string_lossy(), m.mode() & 0o7777, m.uid()))
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -66,6 +66,14 @@ enum Command {
     Logger(runtime::logger::LoggerArgs),
     /// Print what this machine offers a real-time loop.
     Preflight,
+    /// Diagnostics: try to open a deployment's state service and receive one sample (exit 0 if
+    /// one arrives within the timeout). Shows whether this user can reach the deployment.
+    #[command(hide = true)]
+    Probe {
+        config: PathBuf,
+        #[arg(long, default_value_t = 2.0)]
+        timeout: f64,
+    },
     /// Timing audits: the machine's floor against the real pipeline, budgets, histogram logs.
     #[command(subcommand)]
     Latency(afc_latency::LatencyCommand),
@@ -73,6 +81,9 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Files this process creates (iceoryx2's segments and records among them) are its user's alone.
+    // Safety: plain syscall.
+    unsafe { libc::umask(0o077) };
     afc_rt::alloc_count::trace_from_env();
     let result = match cli.command {
         Command::Check { config } => check::run(&config),
@@ -86,6 +97,7 @@ fn main() -> ExitCode {
             Ok(code) => return code,
             Err(e) => Err(e),
         },
+        Command::Probe { config, timeout } => runtime::probe(&config, timeout),
         Command::Preflight => {
             print!("{}", afc_rt::preflight::report(Some(80)));
             Ok(())

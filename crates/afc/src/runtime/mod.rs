@@ -51,3 +51,22 @@ pub fn realtime_setup(role: &str, req: &afc_rt::setup::RtRequest) -> afc_rt::set
     }
     out
 }
+
+/// `afc probe`: opens the deployment's state service and waits for one sample.
+pub fn probe(config: &Path, timeout: f64) -> Result<()> {
+    let cfg = afc_config::Config::load(config)?;
+    let d = &cfg.runtime.deployment;
+    let node = afc_ipc::node(d, "probe")?;
+    let services =
+        afc_ipc::open_services(&node, d, afc_ipc::ServiceSettings { max_buffer: cfg.runtime.logger_buffer })?;
+    let sub = services.state.subscriber_builder().buffer_size(16).create().context("state subscriber")?;
+    let until = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout);
+    while std::time::Instant::now() < until {
+        if let Ok(Some(s)) = sub.receive() {
+            println!("received state sample {} of deployment {d}", s.seq);
+            return Ok(());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    anyhow::bail!("no state sample of deployment {d} within {timeout} s")
+}

@@ -233,6 +233,14 @@ pub fn run(args: RunArgs) -> Result<()> {
         return Err(e);
     }
 
+    // Least privilege: the deployment's segments must be this user's alone.
+    let exposed = afc_ipc::shm_not_private(&rt.deployment);
+    if !exposed.is_empty() {
+        eprintln!(
+            "afc run: WARNING: shared-memory files of deployment `{}` are open to other users: {exposed:?}",
+            rt.deployment
+        );
+    }
     let policy = |r: Role| match r {
         Role::Hal => rt.restart_hal,
         Role::Controller => rt.restart_controller,
@@ -289,7 +297,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     let domain_removed = afc_ipc::remove_deployment_domain(&rt.deployment).unwrap_or(false);
     let shm_left = afc_ipc::shm_files(&rt.deployment);
 
-    let summary = collect(&out, &procs, &rt.deployment, args.lockstep, domain_removed, shm_left)?;
+    let mut summary = collect(&out, &procs, &rt.deployment, args.lockstep, domain_removed, shm_left)?;
+    summary["shm_private"] = exposed.is_empty().into();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

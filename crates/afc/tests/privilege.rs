@@ -1,0 +1,150 @@
+//! Least privilege, with the real kernel's users and capabilities: the stack runs as a user
+//! holding only CAP_SYS_NICE and CAP_IPC_LOCK and gets SCHED_FIFO, and another user cannot reach
+//! the deployment's services. Needs root to switch users (setpriv); elsewhere these tests skip
+//! with a message, and under CI=true they must run.
+
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn can_switch_users() -> bool {
+    let root = unsafe { libc::geteuid() } == 0;
+    let setpriv = Command::new("setpriv").arg("--version").output().is_ok_and(|o| o.status.success());
+    if !(root && setpriv) {
+        assert_ne!(std::env::var("CI").as_deref(), Ok("true"), "CI must run the privilege tests as root with setpriv");
+        eprintln!("skipping: needs root and setpriv (util-linux) to run as another user");
+        return false;
+    }
+    true
+}
+
+/// The test user: `afc-test`, created as a system user if missing (nobody where useradd fails).
+fn test_user() -> (u32, u32) {
+    let id = |flag: &str| {
+        Command::new("id")
+            .args([flag, "afc-test"])
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| String::from_utf8_lossy(&o.stdout).trim().parse().ok())
+    };
+    if id("-u").is_none() {
+        let _ = Command::new("useradd")
+            .args(["--system", "--no-create-home", "--shell", "/usr/sbin/nologin", "afc-test"])
+            .status();
+    }
+    match (id("-u"), id("-g")) {
+        (Some(u), Some(g)) => (u, g),
+        _ => (65534, 65534),
+    }
+}
+
+/// A world-writable scratch directory with a config of its own deployment.
+fn setup(name: &str) -> (PathBuf, PathBuf, String) {
+    let deployment = format!("p-{name}-{}", std::process::id());
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ex1-pendulum-thm2.toml");
+    let text = std::fs::read_to_string(base).unwrap();
+    let cfg = dir.join("config.toml");
+    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n")).unwrap();
+    std::fs::set_permissions(&cfg, std::fs::Permissions::from_mode(0o644)).unwrap();
+    (cfg, dir, deployment)
+}
+
+fn as_user(uid: u32, gid: u32, caps: Option<&str>) -> Command {
+    let mut c = Command::new("setpriv");
+    c.arg(format!("--reuid={uid}")).arg(format!("--regid={gid}")).arg("--clear-groups");
+    if let Some(caps) = caps {
+        c.arg(format!("--inh-caps=-all,{caps}"))
+            .arg(format!("--ambient-caps=-all,{caps}"))
+            .arg(format!("--bounding-set=-all,{caps}"));
+    } else {
+        c.arg("--inh-caps=-all").arg("--bounding-set=-all");
+    }
+    c.arg(env!("CARGO_BIN_EXE_afc"));
+    c
+}
+
+#[test]
+fn runs_as_a_user_with_only_the_documented_capabilities_and_gets_sched_fifo() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    if !can_switch_users() {
+        return;
+    }
+    let (uid, gid) = test_user();
+    let (cfg, dir, _) = setup("caps");
+    let out = as_user(uid, gid, Some("+sys_nice,+ipc_lock"))
+        .arg("run")
+        .arg(&cfg)
+        .args(["--duration", "8", "--json", "--out"])
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let hal: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("run/hal-report.json")).unwrap()).unwrap();
+    // Real-time scheduling in effect, memory locked (no warning), as the unprivileged user.
+    assert_eq!(hal["sched_policy"], "SCHED_FIFO", "{err}");
+    assert_eq!(s["controllers"][0]["sched_policy"], "SCHED_FIFO");
+    assert!(!err.contains("mlockall failed"), "{err}");
+    let owner = std::os::unix::fs::MetadataExt::uid(&std::fs::metadata(dir.join("run/hal-report.json")).unwrap());
+    assert_eq!(owner, uid, "the report was not written by the test user");
+    // Steady tracking: on the first plateau (t = 5.6 s .. 8 s) the error stays small, as in
+    // `afc sim` (0.004 rad there), with room for this VM's missed cycles.
+    assert!(s["max_abs_e_tail"].as_f64().unwrap() < 0.05, "{}", s["max_abs_e_tail"]);
+    assert_eq!(s["shm_private"], true);
+    assert_eq!(s["rt_allocations"], 0);
+}
+
+#[test]
+fn another_user_cannot_open_the_deployments_services() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    if !can_switch_users() {
+        return;
+    }
+    let (uid, gid) = test_user();
+    let (cfg, dir, deployment) = setup("other");
+    let run = Command::new(env!("CARGO_BIN_EXE_afc"))
+        .arg("run")
+        .arg(&cfg)
+        .args(["--duration", "6", "--json", "--out"])
+        .arg(dir.join("run"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while afc_ipc::shm_files(&deployment).len() < 4 {
+        assert!(t.elapsed() < Duration::from_secs(20), "the deployment never came up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1000));
+    // The owner reaches its own deployment (so the probe works) ...
+    let own = Command::new(env!("CARGO_BIN_EXE_afc")).arg("probe").arg(&cfg).output().unwrap();
+    assert!(own.status.success(), "{}", String::from_utf8_lossy(&own.stderr));
+    // ... every file of it is private ...
+    assert_eq!(afc_ipc::shm_not_private(&deployment), Vec::<String>::new());
+    // ... and another user does not.
+    let other = as_user(uid, gid, None).arg("probe").arg(&cfg).output().unwrap();
+    assert!(
+        !other.status.success(),
+        "another user received the deployment's samples: {}",
+        String::from_utf8_lossy(&other.stdout)
+    );
+    let out = run.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["shm_private"], true);
+    // The other user's failed attempt disturbed nothing of ours.
+    assert_eq!(s["shm_left"], serde_json::json!([]));
+}
