@@ -6,6 +6,7 @@ mod progress;
 mod reproduce;
 mod runtime;
 mod sim;
+mod units;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -66,6 +67,13 @@ enum Command {
     Logger(runtime::logger::LoggerArgs),
     /// Print what this machine offers a real-time loop.
     Preflight,
+    /// Write the systemd drop-ins that pin a deployment's units to the config's CPUs.
+    Units {
+        config: PathBuf,
+        /// Where to write the drop-in directories.
+        #[arg(long, default_value = "out/systemd")]
+        out: PathBuf,
+    },
     /// Diagnostics: try to open a deployment's state service and receive one sample (exit 0 if
     /// one arrives within the timeout). Shows whether this user can reach the deployment.
     #[command(hide = true)]
@@ -98,6 +106,7 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::Probe { config, timeout } => runtime::probe(&config, timeout),
+        Command::Units { config, out } => units::run(&config, &out),
         Command::Preflight => {
             print!("{}", afc_rt::preflight::report(Some(80)));
             Ok(())

@@ -449,3 +449,52 @@ fn rotation_splits_the_log_into_files_that_together_hold_every_sample() {
     let published = u(&hal["cycles"]) - u(&hal["overrun_cycles"]);
     assert_eq!(states, (0..published).collect::<Vec<u64>>());
 }
+
+#[test]
+fn every_role_notifies_systemd_and_the_hal_feeds_the_watchdog() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "notify", "");
+    let sock_path = out.parent().unwrap().join("notify.sock");
+    let _ = std::fs::remove_file(&sock_path);
+    let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+    let child = afc()
+        .arg("run")
+        .arg(&cfg)
+        .args(["--duration", "2", "--json", "--out"])
+        .arg(&out)
+        .env("NOTIFY_SOCKET", &sock_path)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 256];
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(30) {
+        match sock.recv(&mut buf) {
+            Ok(n) => got.push(String::from_utf8_lossy(&buf[..n]).into_owned()),
+            Err(_) if got.iter().filter(|m| *m == "READY=1").count() >= 3 && got.iter().any(|m| m == "WATCHDOG=1") => {
+                break;
+            }
+            Err(_) => {}
+        }
+    }
+    let _ = finish(child);
+    assert_eq!(got.iter().filter(|m| *m == "READY=1").count(), 3, "{got:?}");
+    assert!(got.iter().any(|m| m == "WATCHDOG=1"), "{got:?}");
+}
+
+#[test]
+fn a_new_run_never_overwrites_an_earlier_log() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "keep", "");
+    let first = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "1"]));
+    let first_log = PathBuf::from(first["log_path"].as_str().unwrap());
+    let before = std::fs::read(&first_log).unwrap();
+    let second = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "1"]));
+    let second_log = PathBuf::from(second["log_path"].as_str().unwrap());
+    assert_ne!(first_log, second_log);
+    assert_eq!(std::fs::read(&first_log).unwrap(), before, "the first run's log changed");
+    assert!(second_log.exists());
+}

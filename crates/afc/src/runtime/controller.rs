@@ -214,6 +214,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     let ramp_samples = (rt.ramp / cfg.run.sample_period).max(1.0);
 
     ready("controller");
+    super::sd_notify("READY=1");
     while !signals::stop_requested() {
         // Wait for the next sample.
         let sample = match rt.wait {

@@ -9,7 +9,7 @@
 //! runs on a separate thread and reaches the loop through atomics.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, SystemTime};
 
 use afc_config::{Config, Resume, SafeReaction};
@@ -31,7 +31,7 @@ use super::{RoleArgs, ready, realtime_setup, write_report};
 pub struct HalArgs {
     #[command(flatten)]
     pub role: RoleArgs,
-    /// Cycles to run [default: the config's run length].
+    /// Cycles to run [default: the config's run length]; 0 runs until stopped (deployments).
     #[arg(long)]
     pub cycles: Option<u64>,
     /// Timing audits: alternate blocks of this many periods of the pipeline with as many of a
@@ -140,7 +140,10 @@ pub fn run(args: HalArgs) -> Result<()> {
     let cfg = Config::load(&args.role.config)?;
     let rt = &cfg.runtime;
     let lockstep = args.role.lockstep;
-    let cycles = args.cycles.unwrap_or(cfg.run.steps);
+    let cycles = match args.cycles.unwrap_or(cfg.run.steps) {
+        0 => u64::MAX,
+        n => n,
+    };
     let period = cfg.run.sample_period;
     let period_ns = (period * 1e9).round() as u64;
     let deadline_ns = (rt.deadline * period * 1e9) as u64;
@@ -154,12 +157,15 @@ pub fn run(args: HalArgs) -> Result<()> {
     let cmd_sub = services.command.subscriber_builder().buffer_size(16).create().context("command subscriber")?;
     let notifier = services.state_event.notifier_builder().create().context("state notifier")?;
 
-    // Node supervision off the real-time thread.
+    // Node supervision (and systemd's watchdog) off the real-time thread.
     let flags = Arc::new(AtomicU32::new(0));
     let done = Arc::new(AtomicBool::new(false));
+    let alive = Arc::new(AtomicU64::new(0));
     let watcher = {
-        let (flags, done, deployment) = (flags.clone(), done.clone(), rt.deployment.clone());
-        std::thread::Builder::new().name("hal-supervise".into()).spawn(move || supervise(&deployment, &flags, &done))?
+        let (flags, done, alive, deployment) = (flags.clone(), done.clone(), alive.clone(), rt.deployment.clone());
+        std::thread::Builder::new()
+            .name("hal-supervise".into())
+            .spawn(move || supervise(&deployment, &flags, &done, &alive))?
     };
 
     // Wait for the controller's ports before the first cycle, so cycle 0 is not a miss.
@@ -225,6 +231,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let _ = state_pub.update_connections();
     let _ = status_pub.update_connections();
     ready("hal");
+    super::sd_notify("READY=1");
     alloc_count::enter();
     let mut logger_dead = 0u64;
     let mut after_overrun = false;
@@ -412,6 +419,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         index += 1;
         k += 1;
         tick += 1;
+        alive.store(k, Ordering::Relaxed);
     }
     alloc_count::leave();
     let elapsed = Duration::from_nanos(now_ns() - start_mono);
@@ -509,9 +517,16 @@ fn safe_reaction(hal: &mut SimHal, reaction: SafeReaction, last_u: f64) {
     }
 }
 
-/// Every 50 ms: which of the deployment's nodes are alive, and clean-up of dead ones.
-fn supervise(deployment: &str, flags: &AtomicU32, done: &AtomicBool) {
+/// Every 50 ms: which of the deployment's nodes are alive, clean-up of dead ones, and systemd's
+/// watchdog, fed only while the loop makes progress (or has not started yet).
+fn supervise(deployment: &str, flags: &AtomicU32, done: &AtomicBool, alive: &AtomicU64) {
+    let mut last = u64::MAX;
     while !done.load(Ordering::SeqCst) {
+        let now = alive.load(Ordering::Relaxed);
+        if now != last || now == 0 {
+            super::sd_notify("WATCHDOG=1");
+        }
+        last = now;
         if let Ok((alive, dead)) = afc_ipc::list_nodes(deployment) {
             let mut f = 0;
             if !alive.iter().any(|n| n == "afc-logger") {

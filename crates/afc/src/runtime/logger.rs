@@ -333,6 +333,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let offset = realtime_offset_ns();
     let (mut st, mut cm, mut hs) = (TopicCount::default(), TopicCount::default(), TopicCount::default());
     ready("logger");
+    super::sd_notify("READY=1");
     let mut idle_after_stop = 0;
     loop {
         let mut any = false;

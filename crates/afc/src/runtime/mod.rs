@@ -32,6 +32,22 @@ pub fn ready(role: &str) {
     let _ = std::io::stdout().flush();
 }
 
+/// Sends `state` to systemd's notification socket, if the process runs under systemd with one
+/// (`NOTIFY_SOCKET`; `@` starts an abstract name). Does nothing otherwise; never fails.
+pub fn sd_notify(state: &str) {
+    use std::os::linux::net::SocketAddrExt;
+    use std::os::unix::net::{SocketAddr, UnixDatagram};
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else { return };
+    let path = path.to_string_lossy().into_owned();
+    let addr = match path.strip_prefix('@') {
+        Some(abs) => SocketAddr::from_abstract_name(abs.as_bytes()),
+        None => SocketAddr::from_pathname(&path),
+    };
+    if let (Ok(sock), Ok(addr)) = (UnixDatagram::unbound(), addr) {
+        let _ = sock.send_to_addr(state.as_bytes(), &addr);
+    }
+}
+
 /// Writes `value` as pretty JSON to `dir/name`, atomically (temp file, then rename).
 pub fn write_report(dir: &Path, name: &str, value: &impl Serialize) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
