@@ -215,13 +215,20 @@ impl LogFiles {
         if let Some(w) = self.writer.take() {
             w.finish().context("finishing an MCAP file")?;
         }
-        let name = if self.rotating() {
-            format!("{}-{:04}.mcap", self.stem, self.next_index)
-        } else {
-            format!("{}.mcap", self.stem)
+        // Never overwrite a log: an earlier run's files keep their names, this one takes the
+        // next free one.
+        let path = loop {
+            let name = match (self.rotating(), self.next_index) {
+                (true, i) => format!("{}-{i:04}.mcap", self.stem),
+                (false, 0) => format!("{}.mcap", self.stem),
+                (false, i) => format!("{}.{i}.mcap", self.stem),
+            };
+            self.next_index += 1;
+            let path = self.dir.join(name);
+            if !path.exists() {
+                break path;
+            }
         };
-        self.next_index += 1;
-        let path = self.dir.join(name);
         let mut w = afc_mcap::Writer::create(&path, "", "afc logger", self.chunk)
             .with_context(|| format!("creating {}", path.display()))?;
         let s1 = w.add_schema("afc.State", "jsonschema", STATE_SCHEMA.as_bytes())?;
