@@ -47,6 +47,10 @@ fn test_user() -> (u32, u32) {
 
 /// A world-writable scratch directory with a config of its own deployment.
 fn setup(name: &str) -> (PathBuf, PathBuf, String) {
+    setup_with(name, "")
+}
+
+fn setup_with(name: &str, extra: &str) -> (PathBuf, PathBuf, String) {
     let deployment = format!("p-{name}-{}", std::process::id());
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
     let _ = std::fs::remove_dir_all(&dir);
@@ -55,7 +59,7 @@ fn setup(name: &str) -> (PathBuf, PathBuf, String) {
     let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ex1-pendulum-thm2.toml");
     let text = std::fs::read_to_string(base).unwrap();
     let cfg = dir.join("config.toml");
-    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n")).unwrap();
+    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n{extra}\n")).unwrap();
     std::fs::set_permissions(&cfg, std::fs::Permissions::from_mode(0o644)).unwrap();
     (cfg, dir, deployment)
 }
@@ -81,7 +85,9 @@ fn runs_as_a_user_with_only_the_documented_capabilities_and_gets_sched_fifo() {
         return;
     }
     let (uid, gid) = test_user();
-    let (cfg, dir, _) = setup("caps");
+    // Hold the last command through missed cycles: the right safe reaction for a load that
+    // gravity pulls, and this VM misses cycles when it wakes the HAL late.
+    let (cfg, dir, _) = setup_with("caps", "[hal]\nsafe_reaction = \"hold\"\n");
     let out = as_user(uid, gid, Some("+sys_nice,+ipc_lock"))
         .arg("run")
         .arg(&cfg)
