@@ -148,6 +148,7 @@ pub fn parse_stall(s: &str) -> Result<(u64, u64)> {
 pub fn run(cargs: ControllerArgs) -> Result<()> {
     let args = cargs.role;
     let stall = cargs.inject_stall.as_deref().map(parse_stall).transpose()?;
+    let mut next_stall = stall.map_or(u64::MAX, |(every, _)| every - 1);
     signals::install();
     let cfg = Config::load(&args.config)?;
     let rt = &cfg.runtime;
@@ -258,9 +259,14 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
             continue;
         }
         let k = s.seq;
+        // The stall comes at the first sample answered at or after each EVERY-1, 2 EVERY-1, ...
+        // (a late sample may have been skipped: the stall must still happen).
         if let Some((every, periods)) = stall
-            && k % every == every - 1
+            && k >= next_stall
         {
+            while next_stall <= k {
+                next_stall += every;
+            }
             sleep_until_ns(now_ns() + periods * period_ns);
         }
         let t0 = now_ns();
