@@ -297,7 +297,7 @@ fn stopped_controller_misses_equal_the_gap_in_answers() {
     assert!(first + count >= next, "HAL miss run {first}+{count} ends before the gap {last}..{next}");
     // The loop recovered: commands applied again after the gap, to the end.
     assert!(faults(&hal).iter().any(|(c, cause)| cause == "resumed" && *c >= next), "{:?}", faults(&hal));
-    assert_eq!(u(&hal["last_seq"]), 4999);
+    assert_eq!(u(&hal["cycles"]), 5000);
 }
 
 #[test]
@@ -318,7 +318,7 @@ fn stopped_logger_never_stalls_the_loop_and_counts_its_losses() {
     // ~200 overdue cycles. None may come anywhere near that.
     let longest = miss_runs(&hal).iter().map(|r| r.1).max().unwrap_or(0);
     assert!(longest < 150, "the HAL stalled for {longest} cycles");
-    assert_eq!(u(&hal["last_seq"]), 3999);
+    assert_eq!(u(&hal["cycles"]), 4000);
     // The logger's own count of what it lost equals what is missing from its file.
     let lost = u(&run["samples_lost"]);
     assert!(lost > 0, "the stop did not overflow the logger's buffer");
@@ -342,7 +342,7 @@ fn killed_logger_leaves_the_loop_running_and_a_readable_log() {
     let out_json = child.wait_with_output().unwrap();
     assert!(out_json.status.success(), "{}", String::from_utf8_lossy(&out_json.stderr));
     let hal = read_json(&out.join("hal-report.json"));
-    assert_eq!(u(&hal["last_seq"]), 3999, "the loop did not run to the end");
+    assert_eq!(u(&hal["cycles"]), 4000, "the loop did not run to the end");
     assert!(u(&hal["cycles_logger_dead"]) > 0, "the HAL never flagged the dead logger");
     let log = out.join("afc.mcap");
     let ours = afc_mcap::read_messages(&std::fs::read(&log).unwrap()).unwrap();

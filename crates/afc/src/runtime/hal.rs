@@ -455,7 +455,8 @@ pub fn run(args: HalArgs) -> Result<()> {
     let report = HalReport {
         deployment: rt.deployment.clone(),
         lockstep,
-        cycles: last_seq.map_or(0, |s| s + 1),
+        // Cycles covered, those skipped after a late wake-up at the very end included.
+        cycles: k.max(last_seq.map_or(0, |s| s + 1)),
         last_seq,
         period_s: period,
         deadline_misses: misses,
