@@ -1,0 +1,15 @@
+//! CANopen (CiA 301) and the CiA 402 drive profile, as far as one servo in cyclic synchronous
+//! torque mode needs them: COB-IDs, expedited SDO, the PDOs of the minimal map, the statusword's
+//! states, EMCY and heartbeat frames, and a SocketCAN socket filtered in the kernel to the node's
+//! own COB-IDs.
+//!
+//! Every decoder takes the raw identifier and data and returns a typed value or a [`FrameError`]:
+//! a frame of the wrong length or identifier is rejected, never misread, and nothing panics on
+//! any input (property-tested).
+//!
+//! Not built yet: the master's state machine and the HAL backend over it, and the virtual servo.
+
+pub mod bus;
+pub mod frames;
+
+pub use frames::*;
