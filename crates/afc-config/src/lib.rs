@@ -139,6 +139,8 @@ pub struct RuntimeConfig {
     pub measurement_limit: f64,
     /// Lockstep: seconds without a command before the HAL gives up.
     pub stall_timeout: f64,
+    /// Refuse to activate the plant unless the loop got SCHED_FIFO (default: for real drives).
+    pub require_realtime: bool,
     pub wait: Wait,
     pub poll_lead: f64,
     pub logger_buffer: usize,
@@ -628,6 +630,8 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         command_limit: limit("hal.command_limit", h.command_limit)?,
         measurement_limit: limit("hal.measurement_limit", h.measurement_limit)?,
         stall_timeout: h.stall_timeout,
+        // A simulated plant may run best-effort; a real drive must not, unless overridden.
+        require_realtime: h.require_realtime.unwrap_or(h.backend != "sim"),
         wait: i.wait,
         poll_lead,
         logger_buffer: i.logger_buffer,

@@ -88,6 +88,7 @@ pub struct Hal {
     pub command_limit: Option<f64>,
     pub measurement_limit: Option<f64>,
     pub stall_timeout: f64,
+    pub require_realtime: Option<bool>,
 }
 
 impl Default for Hal {
@@ -101,6 +102,7 @@ impl Default for Hal {
             command_limit: None,
             measurement_limit: None,
             stall_timeout: 5.0,
+            require_realtime: None,
         }
     }
 }

@@ -154,3 +154,38 @@ fn another_user_cannot_open_the_deployments_services() {
     // The other user's failed attempt disturbed nothing of ours.
     assert_eq!(s["shm_left"], serde_json::json!([]));
 }
+
+#[test]
+fn the_hal_refuses_a_plant_that_requires_real_time_without_it() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    if !can_switch_users() {
+        return;
+    }
+    let (uid, gid) = test_user();
+    let (cfg, dir, deployment) = setup_with("nort", "[hal]\nrequire_realtime = true\n");
+    // No capabilities: SCHED_FIFO is refused, so the HAL must refuse to activate the plant.
+    let out = as_user(uid, gid, None)
+        .arg("run")
+        .arg(&cfg)
+        .args(["--duration", "2", "--out"])
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("refusing to activate the plant without real-time scheduling"), "{err}");
+    assert!(err.contains("hal.require_realtime = false"), "the override is not named: {err}");
+    assert!(afc_ipc::shm_files(&deployment).is_empty(), "{:?}", afc_ipc::shm_files(&deployment));
+    // The same user without the requirement runs best-effort, with a warning.
+    let (cfg, dir, _) = setup("best");
+    let out = as_user(uid, gid, None)
+        .arg("run")
+        .arg(&cfg)
+        .args(["--duration", "1", "--out"])
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("SCHED_FIFO 80 refused"), "{err}");
+}

@@ -498,3 +498,19 @@ fn a_new_run_never_overwrites_an_earlier_log() {
     assert_eq!(std::fs::read(&first_log).unwrap(), before, "the first run's log changed");
     assert!(second_log.exists());
 }
+
+#[test]
+fn a_full_disk_stops_the_logger_loudly_and_not_the_loop() {
+    let _g = serial();
+    // Demand more free space than any disk has: the logger must stop writing at once.
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "disk", "[logger]\nmin_free_bytes = 1000000000000000000\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "2"]);
+    let res = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{err}");
+    let run: Value = serde_json::from_slice(&res.stdout).unwrap();
+    assert_eq!(run["log_disk_full"], true);
+    assert!(err.contains("logging STOPPED"), "{err}");
+    let hal = read_json(&out.join("hal-report.json"));
+    assert_eq!(u(&hal["cycles"]), 2000, "the loop did not run on");
+}

@@ -188,7 +188,14 @@ pub fn run(args: HalArgs) -> Result<()> {
         &afc_rt::setup::RtRequest { fifo_priority: rt.hal_priority, cpu: rt.hal_cpu, lock_memory: rt.lock_memory },
     );
     let (policy, prio) = afc_rt::setup::current_policy();
-    let _ = rt_out;
+    if rt.require_realtime && !lockstep && !rt_out.fifo {
+        bail!(
+            "refusing to activate the plant without real-time scheduling (hal.require_realtime): SCHED_FIFO {} was refused \
+             ({}). Grant CAP_SYS_NICE (or RLIMIT_RTPRIO), or set hal.require_realtime = false to run best-effort",
+            rt.hal_priority.map_or("-".to_string(), |p| p.to_string()),
+            rt_out.warnings.join("; ")
+        );
+    }
 
     hal.activate().map_err(|e| anyhow::anyhow!("activating the HAL: {:?}", e.kind()))?;
     let mut wakeup = Latency::new("wakeup");
