@@ -361,9 +361,14 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
     Ok(if broken.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(2) })
 }
 
-fn parse_stall(s: &str) -> Result<(u64, u64)> {
+/// Parses the test-only stall injection `EVERY:PERIODS` (shared with the controller).
+pub fn parse_stall(s: &str) -> Result<(u64, u64)> {
     let (a, b) = s.split_once(':').context("--inject-stall takes EVERY:PERIODS")?;
-    Ok((a.parse()?, b.parse()?))
+    let (every, periods): (u64, u64) = (a.parse()?, b.parse()?);
+    if every < 2 || periods == 0 {
+        bail!("--inject-stall: EVERY must be at least 2 and PERIODS at least 1");
+    }
+    Ok((every, periods))
 }
 
 fn cyclictest(prio: u8, cpu: Option<usize>, period: f64, loops: u64) -> String {

@@ -135,15 +135,7 @@ pub struct ControllerArgs {
     pub inject_stall: Option<String>,
 }
 
-/// Parses `EVERY:PERIODS`.
-pub fn parse_stall(s: &str) -> Result<(u64, u64)> {
-    let (a, b) = s.split_once(':').context("--inject-stall takes EVERY:PERIODS")?;
-    let (every, periods): (u64, u64) = (a.parse()?, b.parse()?);
-    if every < 2 || periods == 0 {
-        anyhow::bail!("--inject-stall: EVERY must be at least 2 and PERIODS at least 1");
-    }
-    Ok((every, periods))
-}
+pub use afc_latency::parse_stall;
 
 pub fn run(cargs: ControllerArgs) -> Result<()> {
     let args = cargs.role;
