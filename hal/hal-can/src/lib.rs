@@ -7,9 +7,12 @@
 //! a frame of the wrong length or identifier is rejected, never misread, and nothing panics on
 //! any input (property-tested).
 //!
-//! Not built yet: the master's state machine and the HAL backend over it, and the virtual servo.
+//! [`drive`] holds the drive side of the power state machine, for the virtual servo.
+//!
+//! Not built yet: the master (the HAL backend) and the virtual servo process.
 
 pub mod bus;
+pub mod drive;
 pub mod frames;
 
 pub use frames::*;

@@ -1,0 +1,195 @@
+//! The drive side of the CiA 402 power state machine, for the virtual servo: the state a drive
+//! moves to on a controlword, the statusword it reports, the quick-stop option code (0x605A) and
+//! the fault reaction. The master side walks it with [`crate::DriveState::controlword_toward_enabled`].
+
+use crate::DriveState;
+
+/// What a quick stop ends in, from the quick-stop option code 0x605A.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QuickStopEnd {
+    /// Codes 1-3: stop, then switch-on disabled.
+    SwitchOnDisabled,
+    /// Codes 5-7: stop and stay in quick-stop active.
+    StayActive,
+}
+
+impl QuickStopEnd {
+    pub fn from_option_code(code: i16) -> QuickStopEnd {
+        if (5..=7).contains(&code) { QuickStopEnd::StayActive } else { QuickStopEnd::SwitchOnDisabled }
+    }
+}
+
+/// A drive's power state machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PowerStateMachine {
+    pub state: DriveState,
+    pub quick_stop: QuickStopEnd,
+    last_controlword: u16,
+}
+
+impl PowerStateMachine {
+    /// A drive after boot: switch-on disabled (it passes "not ready to switch on" by itself).
+    pub fn new(quick_stop: QuickStopEnd) -> Self {
+        PowerStateMachine { state: DriveState::SwitchOnDisabled, quick_stop, last_controlword: 0 }
+    }
+
+    /// Whether the motor is energised and follows the target torque.
+    pub fn enabled(&self) -> bool {
+        self.state == DriveState::OperationEnabled
+    }
+
+    /// A fault inside the drive (RPDO or heartbeat timeout, over-current...): fault reaction,
+    /// which then settles in fault ([`PowerStateMachine::settle`]).
+    pub fn fault(&mut self) {
+        if self.state != DriveState::Fault {
+            self.state = DriveState::FaultReactionActive;
+        }
+    }
+
+    /// Completes a fault reaction or a quick stop whose end state is switch-on disabled.
+    pub fn settle(&mut self) {
+        match self.state {
+            DriveState::FaultReactionActive => self.state = DriveState::Fault,
+            DriveState::QuickStopActive if self.quick_stop == QuickStopEnd::SwitchOnDisabled => {
+                self.state = DriveState::SwitchOnDisabled
+            }
+            _ => {}
+        }
+    }
+
+    /// Applies a controlword (CiA 402's transitions; bits 0-3 and 7).
+    pub fn apply(&mut self, cw: u16) {
+        let rising_reset = cw & 0x80 != 0 && self.last_controlword & 0x80 == 0;
+        self.last_controlword = cw;
+        let cmd = cw & 0x8F;
+        use DriveState::*;
+        self.state = match self.state {
+            Fault if rising_reset => SwitchOnDisabled,
+            Fault | FaultReactionActive => self.state,
+            NotReadyToSwitchOn => NotReadyToSwitchOn,
+            // Disable voltage (bit 1 clear) from any powered state.
+            _ if cmd & 0x02 == 0 => SwitchOnDisabled,
+            // Quick stop (bit 1 set, bit 2 clear).
+            ReadyToSwitchOn | SwitchedOn if cmd & 0x06 == 0x02 => SwitchOnDisabled,
+            OperationEnabled if cmd & 0x06 == 0x02 => QuickStopActive,
+            QuickStopActive if cmd & 0x0F == 0x0F && self.quick_stop == QuickStopEnd::StayActive => OperationEnabled,
+            QuickStopActive => QuickStopActive,
+            SwitchOnDisabled if cmd & 0x87 == 0x06 => ReadyToSwitchOn,
+            ReadyToSwitchOn if cmd & 0x8F == 0x07 => SwitchedOn,
+            ReadyToSwitchOn if cmd & 0x8F == 0x0F => OperationEnabled,
+            SwitchedOn if cmd & 0x8F == 0x0F => OperationEnabled,
+            SwitchedOn if cmd & 0x87 == 0x06 => ReadyToSwitchOn,
+            OperationEnabled if cmd & 0x8F == 0x07 => SwitchedOn,
+            OperationEnabled if cmd & 0x87 == 0x06 => ReadyToSwitchOn,
+            s => s,
+        };
+    }
+
+    /// The statusword of the current state (bits 0-6; bit 9 "remote" set).
+    pub fn statusword(&self) -> u16 {
+        use DriveState::*;
+        0x0200
+            | match self.state {
+                NotReadyToSwitchOn => 0x00,
+                SwitchOnDisabled => 0x50,
+                ReadyToSwitchOn => 0x31,
+                SwitchedOn => 0x33,
+                OperationEnabled => 0x37,
+                QuickStopActive => 0x17,
+                FaultReactionActive => 0x1F,
+                Fault => 0x18,
+            }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_masters_controlwords_enable_the_drive() {
+        let mut d = PowerStateMachine::new(QuickStopEnd::SwitchOnDisabled);
+        for _ in 0..5 {
+            let state = DriveState::from_statusword(d.statusword());
+            assert_eq!(state, d.state, "statusword {:#06x} reads back as {state:?}", d.statusword());
+            if d.enabled() {
+                break;
+            }
+            d.apply(state.controlword_toward_enabled());
+        }
+        assert!(d.enabled());
+        assert_eq!(d.statusword() & 0x6F, 0x27);
+    }
+
+    #[test]
+    fn quick_stop_follows_the_option_code() {
+        for (code, end) in [(2, DriveState::SwitchOnDisabled), (6, DriveState::QuickStopActive)] {
+            let mut d = PowerStateMachine::new(QuickStopEnd::from_option_code(code));
+            for cw in [0x06, 0x07, 0x0F] {
+                d.apply(cw);
+            }
+            d.apply(0x02);
+            assert_eq!(d.state, DriveState::QuickStopActive);
+            assert!(!d.enabled());
+            d.settle();
+            assert_eq!(d.state, end, "option code {code}");
+        }
+    }
+
+    #[test]
+    fn a_fault_needs_a_rising_reset_edge() {
+        let mut d = PowerStateMachine::new(QuickStopEnd::SwitchOnDisabled);
+        for cw in [0x06, 0x07, 0x0F] {
+            d.apply(cw);
+        }
+        d.fault();
+        assert_eq!(d.state, DriveState::FaultReactionActive);
+        d.apply(0x0F);
+        assert_eq!(d.state, DriveState::FaultReactionActive, "commands ignored during the reaction");
+        d.settle();
+        assert_eq!(d.state, DriveState::Fault);
+        assert_eq!(DriveState::from_statusword(d.statusword()), DriveState::Fault);
+        d.apply(0x0F);
+        assert_eq!(d.state, DriveState::Fault);
+        d.apply(0x80);
+        assert_eq!(d.state, DriveState::SwitchOnDisabled);
+        // Holding bit 7 is no second reset; the walk up works again.
+        d.fault();
+        d.settle();
+        d.apply(0x80);
+        assert_eq!(d.state, DriveState::Fault, "bit 7 held high is not a rising edge");
+        d.apply(0x00);
+        d.apply(0x80);
+        assert_eq!(d.state, DriveState::SwitchOnDisabled);
+    }
+
+    #[test]
+    fn disable_voltage_drops_out_of_every_powered_state() {
+        for cws in [&[0x06][..], &[0x06, 0x07], &[0x06, 0x07, 0x0F]] {
+            let mut d = PowerStateMachine::new(QuickStopEnd::SwitchOnDisabled);
+            for &cw in cws {
+                d.apply(cw);
+            }
+            d.apply(0x0000);
+            assert_eq!(d.state, DriveState::SwitchOnDisabled, "after {cws:?}");
+        }
+    }
+
+    #[test]
+    fn any_controlword_sequence_keeps_a_valid_readable_state() {
+        let mut x: u32 = 12345;
+        let mut d = PowerStateMachine::new(QuickStopEnd::StayActive);
+        for i in 0..50_000 {
+            x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            let cw = (x >> 16) as u16;
+            d.apply(cw);
+            if i % 97 == 0 {
+                d.fault();
+            }
+            if i % 5 == 0 {
+                d.settle();
+            }
+            assert_eq!(DriveState::from_statusword(d.statusword()), d.state);
+        }
+    }
+}
