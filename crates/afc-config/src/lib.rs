@@ -14,7 +14,7 @@ use afcmac::{
     Afcmac, AfcmacParams, Compensation, Membership, OutputLimit, ReferenceModel, S2Estimate, SaturationMode, Signal,
     WEIGHTS,
 };
-use plant::{ExpTerm, Pendulum, PendulumParams, PlantModel, Robot, RobotParams, ThirdOrder};
+use plant::{ExpTerm, Pendulum, PendulumParams, PlantModel, Robot, RobotParams, Servo, ServoParams, ThirdOrder};
 
 /// A configuration that could not be read or is not valid.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -54,6 +54,7 @@ pub enum PlantConfig {
     Pendulum { params: PendulumParams, initial: [f64; 2] },
     Robot { params: RobotParams, initial: [f64; 2] },
     ThirdOrder { exp_term: ExpTerm, initial: [f64; 3] },
+    Servo { params: ServoParams, initial: [f64; 2] },
 }
 
 impl PlantConfig {
@@ -62,6 +63,7 @@ impl PlantConfig {
             PlantConfig::Pendulum { .. } => "pendulum",
             PlantConfig::Robot { .. } => "robot",
             PlantConfig::ThirdOrder { .. } => "third_order",
+            PlantConfig::Servo { .. } => "servo",
         }
     }
     pub fn order(&self) -> usize {
@@ -75,6 +77,7 @@ impl PlantConfig {
             PlantConfig::Pendulum { params, initial } => PlantModel::Pendulum(Pendulum::new(params, initial)),
             PlantConfig::Robot { params, initial } => PlantModel::Robot(Robot::new(params, initial)),
             PlantConfig::ThirdOrder { exp_term, initial } => PlantModel::ThirdOrder(ThirdOrder::new(exp_term, initial)),
+            PlantConfig::Servo { params, initial } => PlantModel::Servo(Servo::new(params, initial)),
         }
     }
 }
@@ -397,6 +400,25 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
                 raw::ExpTerm::Square => ExpTerm::Square,
             };
             PlantConfig::ThirdOrder { exp_term, initial: [x[0], x[1], x[2]] }
+        }
+        raw::Plant::Servo { initial_state, inertia, gear_ratio, viscous, coulomb, breakaway, encoder_counts } => {
+            let d = ServoParams::default();
+            let params = ServoParams {
+                inertia: positive("plant.inertia", inertia.unwrap_or(d.inertia))?,
+                gear_ratio: positive("plant.gear_ratio", gear_ratio.unwrap_or(d.gear_ratio))?,
+                viscous: non_negative("plant.viscous", viscous.unwrap_or(d.viscous))?,
+                coulomb: non_negative("plant.coulomb", coulomb.unwrap_or(d.coulomb))?,
+                breakaway: non_negative("plant.breakaway", breakaway.unwrap_or(d.breakaway))?,
+                encoder_counts: encoder_counts.unwrap_or(d.encoder_counts),
+            };
+            if params.breakaway < params.coulomb {
+                return Err(err(
+                    "plant.breakaway",
+                    format!("breakaway torque {} is below the Coulomb friction {}", params.breakaway, params.coulomb),
+                ));
+            }
+            let x = initial_n(&initial_state, 2)?;
+            PlantConfig::Servo { params, initial: [x[0], x[1]] }
         }
     };
     let n = plant.order();

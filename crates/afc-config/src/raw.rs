@@ -272,6 +272,15 @@ pub enum Plant {
         #[serde(default)]
         exp_term: ExpTerm,
     },
+    Servo {
+        initial_state: Vec<f64>,
+        inertia: Option<f64>,
+        gear_ratio: Option<f64>,
+        viscous: Option<f64>,
+        coulomb: Option<f64>,
+        breakaway: Option<f64>,
+        encoder_counts: Option<u32>,
+    },
 }
 
 #[derive(Debug, Deserialize, Default, Clone, Copy)]

@@ -170,3 +170,22 @@ fn command_delay_applies_the_command_of_k_minus_delay() {
     let s = run(&cfg, |_| {});
     assert!(s.max_abs_e_after_transient < 0.02, "{s:?}");
 }
+
+#[test]
+fn the_servo_tracks_at_50_hz_with_one_sample_of_delay() {
+    // The low-rate config for the real-time CAN run in the emulated VM: it must track in the
+    // simulator at the same rate and delay ("tracks" is defined against this run).
+    let cfg = load("servo-thm2-50hz");
+    assert_eq!((cfg.run.sample_period, cfg.run.command_delay), (0.02, 1));
+    let s = run(&cfg, |_| {});
+    assert!(s.max_abs_e_after_transient < 0.05, "{s:?}");
+    assert!(s.final_abs_e < 0.01, "{s:?}");
+    assert!(s.chattering_tv_per_s < s.max_abs_u, "{s:?}");
+    // The tuning matters: with the paper's beta = 1 the same loop does not track at this rate and delay.
+    let mut tight = cfg.clone();
+    if let afcmac::Compensation::Smooth { sigma1, sigma2, .. } = tight.controller.compensation {
+        tight.controller.compensation = afcmac::Compensation::Smooth { sigma1, sigma2, beta: 1.0 };
+    }
+    let t = run(&tight, |_| {});
+    assert!(!(t.max_abs_e_tail < 0.05), "beta = 1 should not track at 50 Hz with delay: {t:?}");
+}

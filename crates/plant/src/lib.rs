@@ -9,15 +9,18 @@
 //! - [`Pendulum`]: Example 1, an inverted pendulum with stick-slip joint friction (eq. 64-66).
 //! - [`Robot`]: Example 2, a one-link robot with a square-wave disturbance (eq. 73-74).
 //! - [`ThirdOrder`]: Example 3, a third-order nonlinear system (eq. 78).
+//! - [`Servo`]: a geared servo axis with friction and encoder quantisation (the virtual CAN servo's motor).
 
 mod pendulum;
 mod rk4;
 mod robot;
+mod servo;
 mod third_order;
 
 pub use pendulum::{Pendulum, PendulumParams};
 pub use rk4::rk4;
 pub use robot::{Robot, RobotParams};
+pub use servo::{Servo, ServoParams};
 pub use third_order::{ExpTerm, ThirdOrder};
 
 /// A plant of order `n`: `x^(n) = f(x, t) + g(x) u`.
@@ -63,6 +66,7 @@ pub enum PlantModel {
     Pendulum(Pendulum),
     Robot(Robot),
     ThirdOrder(ThirdOrder),
+    Servo(Servo),
 }
 
 impl Plant for PlantModel {
@@ -71,6 +75,7 @@ impl Plant for PlantModel {
             PlantModel::Pendulum(p) => p.order(),
             PlantModel::Robot(p) => p.order(),
             PlantModel::ThirdOrder(p) => p.order(),
+            PlantModel::Servo(p) => p.order(),
         }
     }
     fn state(&self) -> &[f64] {
@@ -78,6 +83,7 @@ impl Plant for PlantModel {
             PlantModel::Pendulum(p) => p.state(),
             PlantModel::Robot(p) => p.state(),
             PlantModel::ThirdOrder(p) => p.state(),
+            PlantModel::Servo(p) => p.state(),
         }
     }
     fn advance(&mut self, t: f64, u: f64, dt: f64, substeps: u32) {
@@ -85,6 +91,7 @@ impl Plant for PlantModel {
             PlantModel::Pendulum(p) => p.advance(t, u, dt, substeps),
             PlantModel::Robot(p) => p.advance(t, u, dt, substeps),
             PlantModel::ThirdOrder(p) => p.advance(t, u, dt, substeps),
+            PlantModel::Servo(p) => p.advance(t, u, dt, substeps),
         }
     }
 }
