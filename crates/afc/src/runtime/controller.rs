@@ -59,7 +59,8 @@ impl SharedState {
                 std::hint::spin_loop();
                 continue;
             }
-            let words: Vec<f64> = self.words.iter().map(|a| f64::from_bits(a.load(Ordering::Relaxed))).collect();
+            let words: [f64; afcmac::WEIGHTS + 1] =
+                core::array::from_fn(|i| f64::from_bits(self.words[i].load(Ordering::Relaxed)));
             let seq = self.seq.load(Ordering::Relaxed);
             std::sync::atomic::fence(Ordering::Acquire);
             if self.version.load(Ordering::Acquire) == v1 {
