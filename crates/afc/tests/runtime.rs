@@ -315,7 +315,9 @@ fn stopped_logger_never_stalls_the_loop_and_counts_its_losses() {
     let run = finish(child);
     let hal = read_json(&out.join("hal-report.json"));
     // A publisher blocked by the logger would stall the HAL for the whole 200 ms: a run of
-    // ~200 overdue cycles. None may come anywhere near that.
+    // ~200 overdue cycles. None may come anywhere near that. (The HAL also reports how long each
+    // cycle's publishing took, `publish`, for whoever wants to look.)
+    assert!(u(&hal["publish"]["count"]) > 3000);
     let longest = miss_runs(&hal).iter().map(|r| r.1).max().unwrap_or(0);
     assert!(longest < 150, "the HAL stalled for {longest} cycles");
     assert_eq!(u(&hal["cycles"]), 4000);

@@ -103,6 +103,8 @@ pub struct HalReport {
     pub compute: Stats,
     /// State published to command received (the round trip, compute included).
     pub round_trip: Stats,
+    /// Time spent publishing the state and the status in one cycle.
+    pub publish: Stats,
     /// State published to the controller's receipt.
     pub state_to_controller: Stats,
     /// Command published to the HAL's receipt.
@@ -203,6 +205,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut compute = Latency::new("compute");
     let mut to_ctrl = Latency::new("state_to_controller");
     let mut rtt = Latency::new("round_trip");
+    let mut publish = Latency::new("publish");
     let mut back = Latency::new("command_back");
     let mut e2e = Latency::new("end_to_end");
     let mut floor = Latency::new("floor_wakeup");
@@ -316,6 +319,7 @@ pub fn run(args: HalArgs) -> Result<()> {
             }
         }
         state.hal_flags = flags_now | if in_safe { hal_flags::SAFE_REACTION } else { 0 };
+        let t_send = now_ns();
         let _ = state_pub.send_copy(state);
         if rt.wait == afc_config::Wait::Event {
             let _ = notifier.notify();
@@ -421,7 +425,10 @@ pub fn run(args: HalArgs) -> Result<()> {
         status.misses_total = misses;
         status.consecutive_misses = consecutive;
         status.faults = faults.len() as u32;
+        let t_status = now_ns();
         let _ = status_pub.send_copy(status);
+        let publishing = (t_pub - t_send) + (now_ns() - t_status);
+        publish.record(publishing);
         last_seq = Some(k);
         index += 1;
         k += 1;
@@ -480,6 +487,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         ipc: ipc.stats(),
         compute: compute.stats(),
         round_trip: rtt.stats(),
+        publish: publish.stats(),
         state_to_controller: to_ctrl.stats(),
         command_back: back.stats(),
         end_to_end: e2e.stats(),
