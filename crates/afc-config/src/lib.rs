@@ -176,6 +176,59 @@ pub struct RuntimeConfig {
     pub snapshot: Option<PathBuf>,
     pub snapshot_interval: f64,
     pub latency: LatencyBudget,
+    /// The CAN backend's settings (`[can]`, `[vdrive]`); checked whatever the backend.
+    pub can: CanConfig,
+}
+
+/// `[can]` and `[vdrive]`: one CiA 402 servo in cyclic synchronous torque mode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CanConfig {
+    pub iface: String,
+    pub node_id: u8,
+    /// The node id the master's heartbeat is produced under (and the drive's consumer watches).
+    pub master_node_id: u8,
+    /// The COB-ID of SYNC (0x1005); 0x080 is the predefined one.
+    pub sync_cob_id: u32,
+    /// Encoder increments per motor revolution (0x6064 and 0x606C are in increments).
+    pub counts_per_rev: u32,
+    /// Motor revolutions per output revolution.
+    pub gear_ratio: f64,
+    /// The drive's rated torque (0x6076), mN m at the motor: 0x6071 and 0x6077 are per mille of it.
+    pub rated_torque_mnm: u32,
+    /// 0x6072, per mille: the drive's own torque cap.
+    pub max_torque_permille: u16,
+    /// |u| in N m at the output above which the HAL refuses a command.
+    pub torque_limit: f64,
+    pub heartbeat_ms: u16,
+    pub consumer_timeout_ms: u16,
+    pub drive_heartbeat_ms: u16,
+    pub quick_stop_option: i16,
+    pub torque_slope: u32,
+    /// Fraction of the period the HAL waits after SYNC for the TPDOs.
+    pub tpdo_timeout: f64,
+    pub max_missing_tpdo: u32,
+    pub sdo_timeout: f64,
+    pub boot_timeout: f64,
+    pub enable_timeout: f64,
+    pub fault_resets: u32,
+    pub trace: bool,
+    pub monitor: bool,
+    pub vdrive_spawn: bool,
+    pub vdrive_rpdo_timeout_ms: u32,
+    /// SCHED_FIFO priority of the virtual drive (it stands for hardware, so it should not wait
+    /// behind the busy-polling loops); `None`: normal scheduling.
+    pub vdrive_priority: Option<u8>,
+}
+
+impl CanConfig {
+    /// N m at the output per per-mille step of 0x6071.
+    pub fn newton_metres_per_permille(&self) -> f64 {
+        self.rated_torque_mnm as f64 * 1e-6 * self.gear_ratio
+    }
+    /// Output radians per encoder increment.
+    pub fn radians_per_count(&self) -> f64 {
+        2.0 * std::f64::consts::PI / (self.counts_per_rev as f64 * self.gear_ratio)
+    }
 }
 
 /// The timing budget `afc latency audit` checks (each bound optional), and its block length.
@@ -564,9 +617,10 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
         return Err(err("deployment.name", format!("`{deployment}` must be 1-32 characters of [A-Za-z0-9_-]")));
     }
     let h = &file.hal;
-    if h.backend != "sim" {
-        return Err(err("hal.backend", format!("`{}` is not a backend (available: \"sim\")", h.backend)));
+    if h.backend != "sim" && h.backend != "can" {
+        return Err(err("hal.backend", format!("`{}` is not a backend (available: \"sim\", \"can\")", h.backend)));
     }
+    let can = validate_can(file, path)?;
     if !(h.deadline > 0.0 && h.deadline < 1.0) {
         return Err(err("hal.deadline", format!("must be a fraction of the period in (0, 1), got {}", h.deadline)));
     }
@@ -686,5 +740,128 @@ fn validate_runtime(file: &raw::File, path: &Path, run: &RunConfig) -> Result<Ru
             miss_rate: lat.budget_miss_rate,
             floor_block: lat.floor_block.unwrap_or(1000),
         },
+        can,
+    })
+}
+
+fn validate_can(file: &raw::File, path: &Path) -> Result<CanConfig, ConfigError> {
+    let err = |key: &str, reason: String| ConfigError { file: path.into(), key: key.into(), reason };
+    let c = &file.can;
+    if c.iface.is_empty() || c.iface.len() > 15 || c.iface.contains('/') || c.iface.contains(char::is_whitespace) {
+        return Err(err("can.iface", format!("`{}` is not a network interface name (1-15 characters)", c.iface)));
+    }
+    for (key, id) in [("can.node_id", c.node_id), ("can.master_node_id", c.master_node_id)] {
+        if !(1..=127).contains(&id) {
+            return Err(err(key, format!("CANopen node ids are 1..=127, got {id}")));
+        }
+    }
+    if c.node_id == c.master_node_id {
+        return Err(err("can.master_node_id", format!("must differ from can.node_id ({})", c.node_id)));
+    }
+    if !(1..=0x7FF).contains(&c.sync_cob_id) {
+        return Err(err(
+            "can.sync_cob_id",
+            format!("must be an 11-bit identifier 0x001..=0x7FF, got {:#x}", c.sync_cob_id),
+        ));
+    }
+    if c.counts_per_rev == 0 {
+        return Err(err("can.counts_per_rev", "must be at least 1".into()));
+    }
+    if !(c.gear_ratio > 0.0) {
+        return Err(err("can.gear_ratio", format!("must be > 0, got {}", c.gear_ratio)));
+    }
+    if c.rated_torque_mnm == 0 {
+        return Err(err("can.rated_torque_mnm", "must be at least 1 mN m".into()));
+    }
+    if !(1..=32767).contains(&c.max_torque_permille) {
+        return Err(err("can.max_torque_permille", format!("must be in 1..=32767, got {}", c.max_torque_permille)));
+    }
+    let max_nm = c.max_torque_permille as f64 * c.rated_torque_mnm as f64 * 1e-6 * c.gear_ratio;
+    let torque_limit = match c.torque_limit {
+        None => max_nm,
+        Some(t) if t > 0.0 && t <= max_nm * (1.0 + 1e-12) => t,
+        Some(t) => {
+            return Err(err(
+                "can.torque_limit",
+                format!("must be in (0, {max_nm}] N m (the drive's cap, can.max_torque_permille), got {t}"),
+            ));
+        }
+    };
+    if c.heartbeat_ms == 0 || c.drive_heartbeat_ms == 0 {
+        return Err(err("can.heartbeat_ms", "heartbeat periods must be at least 1 ms".into()));
+    }
+    if c.consumer_timeout_ms <= c.heartbeat_ms {
+        return Err(err(
+            "can.consumer_timeout_ms",
+            format!("must exceed the master's heartbeat period can.heartbeat_ms ({} ms)", c.heartbeat_ms),
+        ));
+    }
+    if !matches!(c.quick_stop_option, 0..=2 | 5 | 6) {
+        return Err(err("can.quick_stop_option", format!("0x605A: one of 0, 1, 2, 5, 6, got {}", c.quick_stop_option)));
+    }
+    if !(c.tpdo_timeout > 0.0 && c.tpdo_timeout < 1.0) {
+        return Err(err(
+            "can.tpdo_timeout",
+            format!("must be a fraction of the period in (0, 1), got {}", c.tpdo_timeout),
+        ));
+    }
+    for (key, v) in [
+        ("can.sdo_timeout", c.sdo_timeout),
+        ("can.boot_timeout", c.boot_timeout),
+        ("can.enable_timeout", c.enable_timeout),
+    ] {
+        if !(v > 0.0) {
+            return Err(err(key, format!("must be > 0 s, got {v}")));
+        }
+    }
+    let order = match file.plant {
+        raw::Plant::ThirdOrder { .. } => 3,
+        _ => 2,
+    };
+    if file.hal.backend == "can" && order > 2 {
+        return Err(err(
+            "hal.backend",
+            format!("the CAN backend measures position and velocity: the plant's order must be 1 or 2, got {order}"),
+        ));
+    }
+    if c.max_missing_tpdo > 1000 {
+        return Err(err("can.max_missing_tpdo", format!("must be at most 1000, got {}", c.max_missing_tpdo)));
+    }
+    let v = &file.vdrive;
+    if v.priority.is_some_and(|p| p > 99) {
+        return Err(err(
+            "vdrive.priority",
+            format!("SCHED_FIFO priorities are 1..=99 (0: normal), got {:?}", v.priority),
+        ));
+    }
+    if v.rpdo_timeout_ms == 0 {
+        return Err(err("vdrive.rpdo_timeout_ms", "must be at least 1 ms".into()));
+    }
+    Ok(CanConfig {
+        iface: c.iface.clone(),
+        node_id: c.node_id,
+        master_node_id: c.master_node_id,
+        sync_cob_id: c.sync_cob_id,
+        counts_per_rev: c.counts_per_rev,
+        gear_ratio: c.gear_ratio,
+        rated_torque_mnm: c.rated_torque_mnm,
+        max_torque_permille: c.max_torque_permille,
+        torque_limit,
+        heartbeat_ms: c.heartbeat_ms,
+        consumer_timeout_ms: c.consumer_timeout_ms,
+        drive_heartbeat_ms: c.drive_heartbeat_ms,
+        quick_stop_option: c.quick_stop_option,
+        torque_slope: c.torque_slope,
+        tpdo_timeout: c.tpdo_timeout,
+        max_missing_tpdo: c.max_missing_tpdo,
+        sdo_timeout: c.sdo_timeout,
+        boot_timeout: c.boot_timeout,
+        enable_timeout: c.enable_timeout,
+        fault_resets: c.fault_resets,
+        trace: c.trace,
+        monitor: c.monitor,
+        vdrive_spawn: v.spawn,
+        vdrive_rpdo_timeout_ms: v.rpdo_timeout_ms,
+        vdrive_priority: v.priority.filter(|&p| p > 0),
     })
 }

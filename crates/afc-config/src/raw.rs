@@ -31,6 +31,80 @@ pub struct File {
     pub snapshot: Snapshot,
     #[serde(default)]
     pub latency: Latency,
+    #[serde(default)]
+    pub can: Can,
+    #[serde(default)]
+    pub vdrive: VDrive,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Can {
+    pub iface: String,
+    pub node_id: u8,
+    pub master_node_id: u8,
+    pub sync_cob_id: u32,
+    pub counts_per_rev: u32,
+    pub gear_ratio: f64,
+    pub rated_torque_mnm: u32,
+    pub max_torque_permille: u16,
+    pub torque_limit: Option<f64>,
+    pub heartbeat_ms: u16,
+    pub consumer_timeout_ms: u16,
+    pub drive_heartbeat_ms: u16,
+    pub quick_stop_option: i16,
+    pub torque_slope: u32,
+    pub tpdo_timeout: f64,
+    pub max_missing_tpdo: u32,
+    pub sdo_timeout: f64,
+    pub boot_timeout: f64,
+    pub enable_timeout: f64,
+    pub fault_resets: u32,
+    pub trace: bool,
+    pub monitor: bool,
+}
+
+impl Default for Can {
+    fn default() -> Self {
+        Can {
+            iface: "can0".into(),
+            node_id: 1,
+            master_node_id: 127,
+            sync_cob_id: 0x080,
+            counts_per_rev: 4096,
+            gear_ratio: 1.0,
+            rated_torque_mnm: 1000,
+            max_torque_permille: 1000,
+            torque_limit: None,
+            heartbeat_ms: 50,
+            consumer_timeout_ms: 200,
+            drive_heartbeat_ms: 50,
+            quick_stop_option: 2,
+            torque_slope: 10000,
+            tpdo_timeout: 0.3,
+            max_missing_tpdo: 3,
+            sdo_timeout: 0.5,
+            boot_timeout: 5.0,
+            enable_timeout: 2.0,
+            fault_resets: 1,
+            trace: false,
+            monitor: false,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VDrive {
+    pub spawn: bool,
+    pub rpdo_timeout_ms: u32,
+    pub priority: Option<u8>,
+}
+
+impl Default for VDrive {
+    fn default() -> Self {
+        VDrive { spawn: false, rpdo_timeout_ms: 100, priority: Some(90) }
+    }
 }
 
 #[derive(Debug, Deserialize, Default)]

@@ -5,6 +5,8 @@
 use std::io;
 use std::time::Duration;
 
+use std::os::fd::AsRawFd;
+
 use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, SocketOptions, StandardId};
 
 use crate::frames::{check_node, cob};
@@ -38,17 +40,52 @@ impl Bus {
     /// Opens `iface` for the master of `node`, with kernel filters on the node's answers and all
     /// error frames accepted.
     pub fn open_master(iface: &str, node: u8) -> io::Result<Bus> {
+        Self::open_master_with(iface, node, false)
+    }
+
+    /// As [`Bus::open_master`]; with `echo_rpdo` the socket also receives its own RPDO1 back once
+    /// the kernel has delivered it to every socket on the bus (lockstep orders SYNC after it).
+    pub fn open_master_with(iface: &str, node: u8, echo_rpdo: bool) -> io::Result<Bus> {
         let node = check_node(node).map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, format!("{e:?}")))?;
         let sock = CanSocket::open(iface)?;
-        let filters: Vec<CanFilter> = master_filter_ids(node).iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
+        let mut filters: Vec<CanFilter> = master_filter_ids(node).iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
+        if echo_rpdo {
+            filters.push(CanFilter::new(cob::RPDO1 + node as u32, 0x7FF));
+            sock.set_recv_own_msgs(true)?;
+        }
         sock.set_filters(&filters)?;
         sock.set_error_filter_accept_all()?;
+        sock.set_nonblocking(true)?;
+        Ok(Bus { sock })
+    }
+
+    /// Opens `iface` with kernel filters on exactly `ids` (11-bit, exact match), non-blocking.
+    /// An empty list receives nothing (a socket that only sends).
+    pub fn open_filtered(iface: &str, ids: &[u32]) -> io::Result<Bus> {
+        let sock = CanSocket::open(iface)?;
+        let filters: Vec<CanFilter> = ids.iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
+        sock.set_filters(&filters)?;
+        sock.set_error_filter_drop_all()?;
+        sock.set_nonblocking(true)?;
         Ok(Bus { sock })
     }
 
     /// Opens `iface` with no filter (for peers and tests).
     pub fn open_all(iface: &str) -> io::Result<Bus> {
-        Ok(Bus { sock: CanSocket::open(iface)? })
+        let sock = CanSocket::open(iface)?;
+        sock.set_nonblocking(true)?;
+        Ok(Bus { sock })
+    }
+
+    /// Replaces the kernel filters with exactly `ids`.
+    pub fn set_filter_ids(&self, ids: &[u32]) -> io::Result<()> {
+        let filters: Vec<CanFilter> = ids.iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
+        self.sock.set_filters(&filters)
+    }
+
+    /// The socket, for options this module does not wrap (timestamps, loopback).
+    pub fn socket(&self) -> &CanSocket {
+        &self.sock
     }
 
     /// Sends a standard data frame.
@@ -60,20 +97,62 @@ impl Bus {
         self.sock.write_frame(&frame)
     }
 
-    /// Waits up to `timeout` for a frame; `None` on timeout.
-    pub fn recv(&self, timeout: Duration) -> io::Result<Option<Received>> {
-        match self.sock.read_frame_timeout(timeout) {
-            Ok(f) => {
-                if f.is_error_frame() {
-                    return Ok(Some(Received::Error { class: f.raw_id() & 0x1FFF_FFFF }));
-                }
-                let d = f.data();
-                let mut data = [0u8; 8];
-                data[..d.len()].copy_from_slice(d);
-                Ok(Some(Received::Data { id: f.raw_id() & 0x7FF, len: d.len(), data }))
-            }
+    /// Waits until a frame can be read, at most `timeout_ns` (nanosecond resolution, unlike
+    /// poll's milliseconds). `false` on timeout or a signal.
+    pub fn wait_readable(&self, timeout_ns: u64) -> io::Result<bool> {
+        let mut fd = libc::pollfd { fd: self.sock.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+        let ts = libc::timespec {
+            tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
+            tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
+        };
+        // Safety: one valid pollfd, a valid timespec, no signal mask.
+        let n = unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
+        if n < 0 {
+            let e = io::Error::last_os_error();
+            return if e.kind() == io::ErrorKind::Interrupted { Ok(false) } else { Err(e) };
+        }
+        Ok(n > 0)
+    }
+
+    /// Reads a frame if one is queued (never blocks on a socket opened by this module).
+    pub fn try_recv(&self) -> io::Result<Option<Received>> {
+        match self.sock.read_frame() {
+            Ok(f) => Ok(Some(Self::convert(&f))),
             Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => Ok(None),
             Err(e) => Err(e),
         }
+    }
+
+    fn convert(f: &CanFrame) -> Received {
+        if f.is_error_frame() {
+            return Received::Error { class: f.raw_id() & 0x1FFF_FFFF };
+        }
+        let d = f.data();
+        let mut data = [0u8; 8];
+        data[..d.len()].copy_from_slice(d);
+        Received::Data { id: f.raw_id() & 0x7FF, len: d.len(), data }
+    }
+
+    /// Waits up to `timeout` for a frame; `None` on timeout.
+    pub fn recv(&self, timeout: Duration) -> io::Result<Option<Received>> {
+        let until = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(f) = self.try_recv()? {
+                return Ok(Some(f));
+            }
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            self.wait_readable(left.as_nanos() as u64)?;
+        }
+    }
+
+    /// Sends a frame with the error flag and `class` bits (for fault-injection tests: what a
+    /// controller reports on a real bus).
+    pub fn send_error_frame(&self, class: u32, data: &[u8; 8]) -> io::Result<()> {
+        let frame = socketcan::CanErrorFrame::new_error(class & 0x1FFF_FFFF, data)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, format!("{e:?}")))?;
+        self.sock.write_frame(&frame)
     }
 }

@@ -9,10 +9,14 @@
 //!
 //! [`drive`] holds the drive side of the power state machine, for the virtual servo.
 //!
-//! Not built yet: the master (the HAL backend) and the virtual servo process.
+//! [`master`] is the HAL backend (a CANopen master for one CiA 402 servo), [`vdrive`] the virtual
+//! servo it is tested against, [`monitor`] the bus monitor (kernel timestamps, candump trace).
 
 pub mod bus;
 pub mod drive;
 pub mod frames;
+pub mod master;
+pub mod monitor;
+pub mod vdrive;
 
 pub use frames::*;
