@@ -65,6 +65,8 @@ enum Command {
     Controller(runtime::controller::ControllerArgs),
     /// The logger process: writes every service to an MCAP file (and optionally CSV).
     Logger(runtime::logger::LoggerArgs),
+    /// A virtual CiA 402 servo on a CAN interface (for vcan tests): the config's plant is its motor.
+    Vdrive(runtime::vdrive::VDriveArgs),
     /// Print what this machine offers a real-time loop.
     Preflight,
     /// Write the systemd drop-ins that pin a deployment's units to the config's CPUs.
@@ -101,6 +103,7 @@ fn main() -> ExitCode {
         Command::Hal(a) => runtime::hal::run(a),
         Command::Controller(a) => runtime::controller::run(a),
         Command::Logger(a) => runtime::logger::run(a),
+        Command::Vdrive(a) => runtime::vdrive::run(a),
         Command::Latency(c) => match afc_latency::run(c) {
             Ok(code) => return code,
             Err(e) => Err(e),

@@ -22,6 +22,8 @@ use afc_rt::latency::{Latency, Stats};
 use afc_rt::{alloc_count, signals};
 use afc_sim::{Summary, summary_builder_for};
 use anyhow::{Context, Result, bail};
+use hal_can::master::{CanHal, Counters, MasterFault};
+use hal_can::monitor::{Monitor, MonitorReport, MonitorSettings};
 use hal_sim::SimHal;
 use serde::Serialize;
 
@@ -39,6 +41,74 @@ pub struct HalArgs {
     /// pipeline's cycles stay consecutive; 0 turns it off.
     #[arg(long, default_value_t = 0)]
     pub floor_block: u64,
+    /// CAN backend: never enable the drive's power stage (controlword 0x0000, torque 0), for
+    /// timing audits of the bus with the motor safe. The loop runs as usual.
+    #[arg(long)]
+    pub no_energise: bool,
+}
+
+/// The backends behind one type, so the loop is the same for both.
+#[derive(Debug)]
+// One per process, built once: the size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+enum Backend {
+    Sim(SimHal),
+    Can(CanHal),
+}
+
+impl Hal for Backend {
+    type Error = afc_hal::Error;
+    fn activate(&mut self) -> Result<(), Self::Error> {
+        match self {
+            Backend::Sim(h) => h.activate(),
+            Backend::Can(h) => h.activate(),
+        }
+    }
+    fn read(&mut self, cycle: u64, out: &mut Measurement) -> Result<(), Self::Error> {
+        match self {
+            Backend::Sim(h) => h.read(cycle, out),
+            Backend::Can(h) => h.read(cycle, out),
+        }
+    }
+    fn write(&mut self, cycle: u64, u: f64) -> Result<(), Self::Error> {
+        match self {
+            Backend::Sim(h) => h.write(cycle, u),
+            Backend::Can(h) => h.write(cycle, u),
+        }
+    }
+    fn safe_stop(&mut self) -> Result<(), Self::Error> {
+        match self {
+            Backend::Sim(h) => h.safe_stop(),
+            Backend::Can(h) => h.safe_stop(),
+        }
+    }
+    fn deactivate(&mut self) -> Result<(), Self::Error> {
+        match self {
+            Backend::Sim(h) => h.deactivate(),
+            Backend::Can(h) => h.deactivate(),
+        }
+    }
+    fn lifecycle(&self) -> afc_hal::Lifecycle {
+        match self {
+            Backend::Sim(h) => h.lifecycle(),
+            Backend::Can(h) => h.lifecycle(),
+        }
+    }
+}
+
+/// The CAN backend's part of the report.
+#[derive(Debug, Serialize)]
+pub struct CanReport {
+    pub iface: String,
+    pub node_id: u8,
+    pub energised: bool,
+    pub counters: Counters,
+    /// The first reason the master stopped trusting the drive.
+    pub first_fault: Option<MasterFault>,
+    pub drive_state: String,
+    pub statusword: u16,
+    /// Bus timing from kernel timestamps (`can.monitor`, `can.trace`, audits).
+    pub monitor: Option<MonitorReport>,
 }
 
 /// Why the HAL made its safe reaction (or stopped).
@@ -125,6 +195,7 @@ pub struct HalReport {
     pub rt_allocations: u64,
     pub rt_pool_allocations: u64,
     pub stopped_by_signal: Option<i32>,
+    pub can: Option<CanReport>,
 }
 
 const MAX_RECORDS: usize = 65536;
@@ -151,7 +222,13 @@ pub fn run(args: HalArgs) -> Result<()> {
     let deadline_ns = (rt.deadline * period * 1e9) as u64;
     let stall_ns = (rt.stall_timeout * 1e9) as u64;
 
-    let mut hal = SimHal::new(cfg.build_plant(), period, cfg.run.substeps, cfg.run.command_delay, rt.command_limit);
+    let is_can = rt.hal_backend == "can";
+    let mut hal = if is_can {
+        let s = super::master_settings(&cfg, lockstep, !args.no_energise);
+        Backend::Can(CanHal::open(s).map_err(|e| anyhow::anyhow!("{e} (is the interface up? see README: CAN set-up)"))?)
+    } else {
+        Backend::Sim(SimHal::new(cfg.build_plant(), period, cfg.run.substeps, cfg.run.command_delay, rt.command_limit))
+    };
     let node = afc_ipc::node(&rt.deployment, "hal")?;
     let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
     let state_pub = services.state.publisher_builder().create().context("state publisher")?;
@@ -189,6 +266,20 @@ pub fn run(args: HalArgs) -> Result<()> {
         "hal",
         &afc_rt::setup::RtRequest { fifo_priority: rt.hal_priority, cpu: rt.hal_cpu, lock_memory: rt.lock_memory },
     );
+    // The bus monitor's thread inherits the loop's scheduling, so it keeps up with the bus.
+    let monitor = if is_can && (rt.can.monitor || rt.can.trace || args.role.lockstep || args.floor_block > 0) {
+        std::fs::create_dir_all(&args.role.out)?;
+        Some(Monitor::start(MonitorSettings {
+            iface: rt.can.iface.clone(),
+            node: rt.can.node_id,
+            master_node: rt.can.master_node_id,
+            sync_id: rt.can.sync_cob_id,
+            period: Duration::from_nanos(period_ns),
+            trace: rt.can.trace.then(|| args.role.out.join("can.log")),
+        })?)
+    } else {
+        None
+    };
     let (policy, prio) = afc_rt::setup::current_policy();
     if rt.require_realtime && !lockstep && !rt_out.fifo {
         bail!(
@@ -199,7 +290,12 @@ pub fn run(args: HalArgs) -> Result<()> {
         );
     }
 
-    hal.activate().map_err(|e| anyhow::anyhow!("activating the HAL: {:?}", e.kind()))?;
+    match &mut hal {
+        Backend::Can(h) => h.activate_detailed().map_err(|e| {
+            anyhow::anyhow!("activating the CAN drive (node {} on {}): {e}", rt.can.node_id, rt.can.iface)
+        })?,
+        h => h.activate().map_err(|e| anyhow::anyhow!("activating the HAL: {:?}", e.kind()))?,
+    }
     let mut wakeup = Latency::new("wakeup");
     let mut ipc = Latency::new("ipc");
     let mut compute = Latency::new("compute");
@@ -224,7 +320,7 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut last_cmd_seq = 0u64;
     let mut in_safe = false;
     let mut last_seq = None;
-    let base_flags = hal_flags::SIMULATED | if lockstep { hal_flags::LOCKSTEP } else { 0 };
+    let base_flags = if is_can { 0 } else { hal_flags::SIMULATED } | if lockstep { hal_flags::LOCKSTEP } else { 0 };
     let started = SystemTime::now();
     let start_mono = now_ns();
     let clock = LoopClock::starting_in(period_ns, 2_000_000);
@@ -394,6 +490,11 @@ pub fn run(args: HalArgs) -> Result<()> {
                     }
                 }
             }
+            None if signals::stop_requested() => {
+                // Stopped while waiting: not a miss, the loop ends.
+                last_seq = Some(k);
+                break;
+            }
             None => {
                 if lockstep {
                     fault(&mut faults, k, Cause::Stalled, reaction_name(rt.safe_reaction));
@@ -453,6 +554,29 @@ pub fn run(args: HalArgs) -> Result<()> {
     }
     let _ = hal.safe_stop();
     let _ = hal.deactivate();
+    let monitor = match monitor {
+        Some(m) => Some(m.finish().context("the CAN bus monitor")?),
+        None => None,
+    };
+    let can = match &hal {
+        Backend::Can(h) => {
+            if let Some(f) = h.last_fault() {
+                eprintln!("afc hal: CAN drive: first fault {f:?} (drive state {:?})", h.drive_state());
+            }
+            Some(CanReport {
+                iface: rt.can.iface.clone(),
+                node_id: rt.can.node_id,
+                energised: !args.no_energise,
+                counters: *h.counters(),
+                first_fault: h.last_fault(),
+                drive_state: format!("{:?}", h.drive_state()),
+                statusword: h.statusword(),
+                monitor: monitor.as_ref().map(|m| m.report.clone()),
+            })
+        }
+        Backend::Sim(_) => None,
+    };
+    drop(hal);
     done.store(true, Ordering::SeqCst);
     let _ = watcher.join();
 
@@ -463,7 +587,10 @@ pub fn run(args: HalArgs) -> Result<()> {
         &log_path,
         started,
         elapsed,
-        &[&wakeup, &ipc, &compute, &rtt, &to_ctrl, &back, &e2e, &floor],
+        &[&wakeup, &ipc, &compute, &rtt, &to_ctrl, &back, &e2e, &floor]
+            .into_iter()
+            .chain(monitor.iter().flat_map(|m| m.histograms.iter()))
+            .collect::<Vec<_>>(),
     )
     .with_context(|| format!("writing {}", log_path.display()))?;
     let report = HalReport {
@@ -502,6 +629,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         rt_allocations: alloc_count::count(),
         rt_pool_allocations: alloc_count::pooled(),
         stopped_by_signal: signals::stop_signal(),
+        can,
     };
     write_report(dir, "hal-report.json", &report)?;
     Ok(())
@@ -521,7 +649,7 @@ fn record_miss(runs: &mut Vec<MissRun>, dropped: &mut u64, k: u64) {
     }
 }
 
-fn safe_reaction(hal: &mut SimHal, reaction: SafeReaction, last_u: f64) {
+fn safe_reaction(hal: &mut impl Hal, reaction: SafeReaction, last_u: f64) {
     match reaction {
         // Hold: keep the last good command, for a load that gravity pulls.
         SafeReaction::Hold => {

@@ -6,6 +6,7 @@ pub mod controller;
 pub mod hal;
 pub mod logger;
 pub mod run;
+pub mod vdrive;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -85,4 +86,37 @@ pub fn probe(config: &Path, timeout: f64) -> Result<()> {
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
     anyhow::bail!("no state sample of deployment {d} within {timeout} s")
+}
+
+/// The CAN master's settings from a config. Lockstep waits for the TPDOs up to 0.1 s
+/// (or the stall timeout, if shorter) instead of a fraction of the period.
+pub fn master_settings(cfg: &afc_config::Config, lockstep: bool, energise: bool) -> hal_can::master::MasterSettings {
+    let c = &cfg.runtime.can;
+    hal_can::master::MasterSettings {
+        iface: c.iface.clone(),
+        node: c.node_id,
+        master_node: c.master_node_id,
+        sync_id: c.sync_cob_id,
+        period: std::time::Duration::from_secs_f64(cfg.run.sample_period),
+        lockstep,
+        lockstep_wait: std::time::Duration::from_secs_f64(cfg.runtime.stall_timeout.min(0.1)),
+        order: plant::Plant::order(&cfg.build_plant()).min(2),
+        counts_per_rev: c.counts_per_rev,
+        gear_ratio: c.gear_ratio,
+        rated_torque_mnm: c.rated_torque_mnm,
+        max_torque_permille: c.max_torque_permille,
+        torque_limit: c.torque_limit.min(cfg.runtime.command_limit),
+        heartbeat_ms: c.heartbeat_ms,
+        consumer_timeout_ms: c.consumer_timeout_ms,
+        drive_heartbeat_ms: c.drive_heartbeat_ms,
+        quick_stop_option: c.quick_stop_option,
+        torque_slope: c.torque_slope,
+        tpdo_timeout: c.tpdo_timeout,
+        max_missing_tpdo: c.max_missing_tpdo,
+        sdo_timeout: std::time::Duration::from_secs_f64(c.sdo_timeout),
+        boot_timeout: std::time::Duration::from_secs_f64(c.boot_timeout),
+        enable_timeout: std::time::Duration::from_secs_f64(c.enable_timeout),
+        fault_resets: c.fault_resets,
+        energise,
+    }
 }

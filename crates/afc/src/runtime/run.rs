@@ -45,6 +45,8 @@ enum Role {
     Logger,
     Controller,
     Hal,
+    /// The virtual CAN servo, when the config asks for it (`vdrive.spawn`).
+    VDrive,
 }
 
 impl Role {
@@ -53,6 +55,7 @@ impl Role {
             Role::Logger => "logger",
             Role::Controller => "controller",
             Role::Hal => "hal",
+            Role::VDrive => "vdrive",
         }
     }
 }
@@ -81,7 +84,7 @@ impl Launcher {
     fn spawn(&self, role: Role, attempt: u32) -> Result<Child> {
         let mut cmd = Command::new(&self.exe);
         cmd.arg(role.name()).arg(&self.config).arg("--out").arg(&self.out);
-        if self.lockstep {
+        if self.lockstep && role != Role::VDrive {
             cmd.arg("--lockstep");
         }
         match role {
@@ -99,7 +102,7 @@ impl Launcher {
             Role::Logger if attempt > 0 => {
                 cmd.arg("--file").arg(format!("afc-{attempt}.mcap"));
             }
-            Role::Logger => {}
+            Role::Logger | Role::VDrive => {}
         }
         cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit());
         let mut child = cmd.spawn().with_context(|| format!("starting the {} process", role.name()))?;
@@ -217,6 +220,14 @@ pub fn run(args: RunArgs) -> Result<()> {
         super::controller::parse_stall(s)?;
     }
 
+    // The virtual drive first: the HAL boots it when it starts.
+    let mut vdrive = if rt.hal_backend == "can" && rt.can.vdrive_spawn {
+        let _ = std::fs::remove_file(out.join("vdrive-report.json"));
+        let child = launcher.spawn(Role::VDrive, 0)?;
+        Some(Proc { role: Role::VDrive, pids: vec![child.id()], child, restarts: 0, exits: vec![], running: true })
+    } else {
+        None
+    };
     let mut procs: Vec<Proc> = Vec::new();
     let started = (|| -> Result<()> {
         for role in [Role::Logger, Role::Controller, Role::Hal] {
@@ -226,7 +237,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         Ok(())
     })();
     if let Err(e) = started {
-        for p in procs.iter_mut().rev() {
+        for p in procs.iter_mut().rev().chain(vdrive.as_mut()) {
             terminate(p);
         }
         let _ = afc_ipc::remove_deployment_domain(&rt.deployment);
@@ -245,6 +256,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         Role::Hal => rt.restart_hal,
         Role::Controller => rt.restart_controller,
         Role::Logger => rt.restart_logger,
+        Role::VDrive => Restart::Never,
     };
     let mut stop_sent = false;
     let hal_status = loop {
@@ -293,6 +305,10 @@ pub fn run(args: RunArgs) -> Result<()> {
     // The HAL is done: stop the controller, then the logger (which drains its queues first).
     terminate(&mut procs[1]);
     terminate(&mut procs[0]);
+    if let Some(v) = vdrive.as_mut() {
+        terminate(v);
+    }
+    procs.extend(vdrive);
     let _ = afc_ipc::clean_dead_nodes(&rt.deployment);
     let domain_removed = afc_ipc::remove_deployment_domain(&rt.deployment).unwrap_or(false);
     let shm_left = afc_ipc::shm_files(&rt.deployment);
@@ -379,6 +395,12 @@ fn collect(
     }
     v.insert("processes".into(), roles.into());
     v.insert("controllers".into(), controllers.into());
+    if !hal["can"].is_null() {
+        v.insert("can".into(), hal["can"].clone());
+    }
+    if let Some(d) = read_json(&out.join("vdrive-report.json")) {
+        v.insert("vdrive".into(), d);
+    }
     v.insert("domain_removed".into(), domain_removed.into());
     v.insert("shm_left".into(), shm_left.into());
     Ok(Value::Object(v))

@@ -1,0 +1,82 @@
+//! `afc vdrive --iface IF --node-id N CONFIG`: the virtual CiA 402 servo (`hal_can::vdrive`) as
+//! its own process, its motor the config's plant. It runs until SIGINT/SIGTERM and then writes
+//! `vdrive-report.json` (the faults it went through, the SYNCs it saw) into `--out`.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use afc_config::Config;
+use afc_rt::signals;
+use anyhow::{Context, Result};
+use hal_can::vdrive::{DriveSettings, VirtualDrive};
+
+use super::{ready, write_report};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct VDriveArgs {
+    /// The configuration file: its plant is the motor, `[can]` gives the units.
+    pub config: PathBuf,
+    /// The CAN interface [default: the config's can.iface].
+    #[arg(long)]
+    pub iface: Option<String>,
+    /// The node id [default: the config's can.node_id].
+    #[arg(long)]
+    pub node_id: Option<u8>,
+    /// Where the report goes.
+    #[arg(long, default_value = "out/run")]
+    pub out: PathBuf,
+}
+
+pub fn settings(cfg: &Config, iface: Option<String>, node: Option<u8>) -> DriveSettings {
+    let c = &cfg.runtime.can;
+    DriveSettings {
+        iface: iface.unwrap_or_else(|| c.iface.clone()),
+        node: node.unwrap_or(c.node_id),
+        counts_per_rev: c.counts_per_rev,
+        gear_ratio: c.gear_ratio,
+        rated_torque_mnm: c.rated_torque_mnm,
+        default_period: Duration::from_secs_f64(cfg.run.sample_period),
+        substeps: cfg.run.substeps,
+        rpdo_timeout: Duration::from_millis(c.vdrive_rpdo_timeout_ms as u64),
+    }
+}
+
+pub fn run(args: VDriveArgs) -> Result<()> {
+    signals::install();
+    let cfg = Config::load(&args.config)?;
+    if let Some(n) = args.node_id {
+        hal_can::check_node(n).map_err(|_| anyhow::anyhow!("--node-id: CANopen node ids are 1..=127, got {n}"))?;
+    }
+    let s = settings(&cfg, args.iface, args.node_id);
+    let (iface, node) = (s.iface.clone(), s.node);
+    let mut drive = VirtualDrive::new(s, cfg.build_plant())
+        .with_context(|| format!("opening {iface} for the virtual drive (is the interface up? see tools/vcan-run)"))?;
+    // Test hooks by SYNC number (see hal_can::vdrive::VirtualDrive::schedule).
+    if let Ok(spec) = std::env::var("AFC_VDRIVE_INJECT") {
+        drive.schedule(&spec).map_err(|e| anyhow::anyhow!("AFC_VDRIVE_INJECT: {e}"))?;
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::spawn(move || {
+        while !signals::stop_requested() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        flag.store(true, Ordering::Relaxed);
+    });
+    if let Some(p) = cfg.runtime.can.vdrive_priority {
+        super::realtime_setup(
+            "vdrive",
+            &afc_rt::setup::RtRequest { fifo_priority: Some(p), cpu: None, lock_memory: false },
+        );
+    }
+    eprintln!("afc vdrive: node {node} on {iface}, motor `{}`", cfg.plant.name());
+    ready("vdrive");
+    let report = drive.run(&stop).with_context(|| format!("the virtual drive on {iface}"))?;
+    for f in &report.faults {
+        eprintln!("afc vdrive: fault 0x{:04X} at SYNC {}", f.code, f.sync);
+    }
+    write_report(&args.out, "vdrive-report.json", &report)?;
+    Ok(())
+}
