@@ -96,3 +96,214 @@ fn an_sdo_upload_is_answered_across_the_bus() {
     };
     assert_eq!(answer, Sdo::UploadOk { index: 0x6061, sub: 0, value: 10, len: 1 });
 }
+
+// ---- The master against the virtual drive (in-process threads, a real vcan bus) ----
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+
+use afc_hal::{Hal, Lifecycle, Measurement};
+use hal_can::master::{CanHal, MasterSettings};
+use hal_can::vdrive::{DriveReport, DriveSettings, VirtualDrive};
+use plant::{PlantModel, Servo, ServoParams};
+
+/// Node ids handed out to the drives of this test binary (every test gets fresh ones).
+static NEXT_NODE: AtomicU8 = AtomicU8::new(20);
+
+fn settings(node: u8, lockstep: bool) -> MasterSettings {
+    MasterSettings {
+        iface: "vcan0".into(),
+        node,
+        master_node: 127,
+        // Each master of this binary has its own SYNC (0x1005): drives on one bus see every SYNC.
+        sync_id: 0x100 + node as u32,
+        period: Duration::from_millis(10),
+        lockstep,
+        lockstep_wait: Duration::from_millis(200),
+        order: 2,
+        counts_per_rev: 4096,
+        gear_ratio: 10.0,
+        rated_torque_mnm: 100,
+        max_torque_permille: 2000,
+        torque_limit: 1.5,
+        heartbeat_ms: 50,
+        consumer_timeout_ms: 500,
+        drive_heartbeat_ms: 50,
+        quick_stop_option: 2,
+        torque_slope: 100_000,
+        tpdo_timeout: 0.5,
+        max_missing_tpdo: 3,
+        sdo_timeout: Duration::from_secs(2),
+        boot_timeout: Duration::from_secs(5),
+        enable_timeout: Duration::from_secs(5),
+        fault_resets: 1,
+        energise: true,
+    }
+}
+
+/// A virtual drive (servo motor) on its own thread; stopped and joined on drop.
+struct DriveThread {
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<DriveReport>>,
+}
+
+impl DriveThread {
+    fn start(node: u8) -> DriveThread {
+        let s = DriveSettings {
+            iface: "vcan0".into(),
+            node,
+            counts_per_rev: 4096,
+            gear_ratio: 10.0,
+            rated_torque_mnm: 100,
+            default_period: Duration::from_millis(10),
+            substeps: 1,
+            rpdo_timeout: Duration::from_millis(500),
+        };
+        let plant = PlantModel::Servo(Servo::new(ServoParams::default(), [0.0, 0.0]));
+        let mut d = VirtualDrive::new(s, plant).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let handle = std::thread::spawn(move || d.run(&flag).unwrap());
+        DriveThread { stop, handle: Some(handle) }
+    }
+    fn finish(mut self) -> DriveReport {
+        self.stop.store(true, Ordering::Relaxed);
+        self.handle.take().unwrap().join().unwrap()
+    }
+}
+
+impl Drop for DriveThread {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+#[test]
+fn the_master_passes_the_hal_conformance_suite_against_the_virtual_drive() {
+    if !bus_or_skip() {
+        return;
+    }
+    let mut drives = Vec::new();
+    let make = || {
+        let node = NEXT_NODE.fetch_add(1, Ordering::Relaxed);
+        drives.push(DriveThread::start(node));
+        CanHal::open(settings(node, true)).unwrap()
+    };
+    afc_hal::conformance::run_all(
+        make,
+        afc_hal::conformance::Expectations { valid_command: 0.2, out_of_limit_command: Some(1.6) },
+    );
+}
+
+#[test]
+fn a_panic_with_the_drive_enabled_still_stops_it() {
+    if !bus_or_skip() {
+        return;
+    }
+    let node = NEXT_NODE.fetch_add(1, Ordering::Relaxed);
+    let drive = DriveThread::start(node);
+    let r = std::panic::catch_unwind(|| {
+        let mut hal = CanHal::open(settings(node, true)).unwrap();
+        hal.activate().unwrap();
+        let mut m = Measurement::default();
+        for k in 0..50 {
+            hal.read(k, &mut m).unwrap();
+            hal.write(k, 0.5).unwrap();
+        }
+        assert!(m.x[1] > 0.0, "a positive torque turns the axis forward: {m:?}");
+        assert_eq!(hal.lifecycle(), Lifecycle::Active);
+        panic!("a bug in the loop");
+    });
+    assert!(r.is_err());
+    let report = drive.finish();
+    assert_eq!(report.quick_stops, 1, "the drop ran quick stop: {report:?}");
+    assert_eq!(report.final_state, "SwitchOnDisabled", "then disable voltage: {report:?}");
+    assert!(report.faults.is_empty(), "a clean stop, not a watchdog fault: {report:?}");
+}
+
+#[test]
+fn the_master_drives_a_servo_emulated_by_python_canopen() {
+    if !bus_or_skip() {
+        return;
+    }
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let report_path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("canopen-drive.json");
+    let _ = std::fs::remove_file(&report_path);
+    let node = 7u8;
+    let mut peer = match std::process::Command::new("python3")
+        .arg(root.join("tools/canopen-drive"))
+        .args(["--iface", "vcan0", "--node", "7", "--rated-torque", "100", "--gear", "10", "--report"])
+        .arg(&report_path)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+    {
+        Ok(c) => c,
+        Err(e) => panic!("python3: {e}"),
+    };
+    let mut line = String::new();
+    use std::io::BufRead;
+    std::io::BufReader::new(peer.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    if !line.starts_with("READY") {
+        let out = peer.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("are missing") && std::env::var("CI").as_deref() != Ok("true") {
+            eprintln!("skipping: {err} (.ci/run installs them)");
+            return;
+        }
+        panic!("the python-canopen drive did not start: {err}");
+    }
+    let mut s = settings(node, true);
+    // The Python peer answers SYNC in milliseconds natively, tens of them under emulation.
+    s.lockstep_wait = Duration::from_millis(500);
+    s.sync_id = 0x080;
+    let mut hal = CanHal::open(s).unwrap();
+    hal.activate_detailed().unwrap_or_else(|e| panic!("against python-canopen: {e}"));
+    let mut m = Measurement::default();
+    let mut positions = Vec::new();
+    for k in 0..40 {
+        hal.read(k, &mut m).unwrap();
+        positions.push(m.x[0]);
+        hal.write(k, 0.5).unwrap();
+    }
+    hal.deactivate().unwrap();
+    let counters = *hal.counters();
+    drop(hal);
+    unsafe { libc::kill(peer.id() as i32, libc::SIGTERM) };
+    let out = peer.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    let e = &r["entries"];
+    // What our master configured, as the third-party stack stored it.
+    assert_eq!(e["6060:0"], 10, "mode: cyclic synchronous torque");
+    assert_eq!(e["1006:0"], 10_000, "cycle period in us");
+    // The heartbeat consumer: our node id and timeout at activation, cleared by the clean exit.
+    let consumer: Vec<u64> = r["writes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w[0] == 0x1016 && w[1] == 1)
+        .map(|w| w[2].as_u64().unwrap())
+        .collect();
+    assert_eq!(consumer, vec![(127 << 16) | 500, 0], "0x1016:1 writes");
+    assert_eq!(e["1017:0"], 50);
+    assert_eq!(e["1600"], serde_json::json!([0x6040_0010u32, 0x6071_0010u32]));
+    assert_eq!(e["1A00"], serde_json::json!([0x6041_0010u32, 0x6064_0020u32, 0x6077_0010u32]));
+    assert_eq!(e["1A01"], serde_json::json!([0x606C_0020u32, 0x6061_0008u32]));
+    assert_eq!(e["1400:1"], 0x200 + node as u32, "RPDO1 enabled on its COB-ID");
+    assert_eq!(e["1800:2"], 1, "TPDO1 every SYNC");
+    // The walk up, then the stop: quick stop, disable voltage.
+    let cws: Vec<u64> = r["controlwords"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert_eq!(cws, vec![0x06, 0x07, 0x0F, 0x02, 0x00], "controlwords the peer saw");
+    assert_eq!(r["final_state"], "switch_on_disabled");
+    // 0.5 N m at the output = 0.05 N m at the motor = 500 per mille of 100 mN m.
+    assert!(r["torques"].as_array().unwrap().iter().all(|t| t == 0 || t == 500), "{}", r["torques"]);
+    assert!(r["torques"].as_array().unwrap().iter().filter(|t| **t == 500).count() >= 35);
+    // And the peer's TPDOs decode to a motion our torque explains: monotonic forward.
+    assert!(positions.windows(2).all(|w| w[1] >= w[0]), "{positions:?}");
+    assert!(positions[39] > 0.0, "{positions:?}");
+    assert_eq!(counters.rejected_length + counters.rejected_duplicate, 0, "{counters:?}");
+}

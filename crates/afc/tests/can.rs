@@ -1,0 +1,479 @@
+//! The whole stack over CAN: `afc run` with the CiA 402 master as the HAL and the virtual servo
+//! `afc vdrive` as the plant, on vcan0. Run where vcan0 exists, or through tools/vcan-run (which
+//! boots a guest with CAN where this kernel has none); under CI=true a missing vcan0 fails them.
+//!
+//! Determinism: in lockstep the frames of a cycle follow each other (SYNC k, TPDOs k, RPDO k,
+//! SYNC k+1), so a lockstep run is a pure function of the config and the drive's test hooks.
+//! Faults are injected by SYNC number (AFC_VDRIVE_INJECT) or as frames from the test.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serial() -> Option<std::sync::MutexGuard<'static, ()>> {
+    let g = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    if std::fs::metadata("/sys/class/net/vcan0").is_ok() {
+        return Some(g);
+    }
+    assert_ne!(
+        std::env::var("CI").as_deref(),
+        Ok("true"),
+        "vcan0 is not available: under CI the CAN tests must run, through tools/vcan-run"
+    );
+    eprintln!("skipping: no vcan0 here; run these tests with tools/vcan-run (tools/test does)");
+    None
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// A copy of a shipped config with its own deployment name, `replace` applied, `extra` appended.
+fn test_config(base: &str, name: &str, replace: &[(&str, &str)], extra: &str) -> (PathBuf, PathBuf) {
+    let deployment = format!("c-{name}-{}", std::process::id());
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut text = std::fs::read_to_string(root().join("configs").join(format!("{base}.toml"))).unwrap();
+    for (a, b) in replace {
+        assert!(text.contains(a), "{base}.toml has no `{a}`");
+        text = text.replace(a, b);
+    }
+    let cfg = dir.join("config.toml");
+    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n{extra}\n")).unwrap();
+    (cfg, dir.join("run"))
+}
+
+fn afc() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_afc"))
+}
+
+fn spawn_run(cfg: &Path, out: &Path, args: &[&str], env: &[(&str, &str)]) -> Child {
+    afc()
+        .arg("run")
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .arg("--json")
+        .args(args)
+        .envs(env.iter().copied())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The run's JSON summary; `ok`: whether it must have succeeded.
+fn finish(child: Child, ok: bool) -> Value {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if ok {
+        assert!(out.status.success(), "afc run failed: {stderr}");
+    }
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
+}
+
+fn sim(cfg: &Path, out: &Path) -> Value {
+    let o = afc().args(["sim", "--json", "--no-plots", "--out"]).arg(out).arg(cfg).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn u(v: &Value) -> u64 {
+    v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
+}
+
+fn causes(run: &Value) -> Vec<String> {
+    run["faults"].as_array().unwrap().iter().map(|f| f["cause"].as_str().unwrap().to_string()).collect()
+}
+
+/// The logger's messages: (state x by seq, command u by seq).
+fn logged(run: &Value) -> (HashMap<u64, Vec<f64>>, HashMap<u64, f64>) {
+    let path = run["log_path"].as_str().expect("a log");
+    let (mut x, mut cmd) = (HashMap::new(), HashMap::new());
+    for m in afc_mcap::read_messages(&std::fs::read(path).unwrap()).unwrap() {
+        let v: Value = serde_json::from_slice(&m.3).unwrap();
+        let Some(seq) = v["seq"].as_u64() else { continue };
+        if let Some(a) = v["x"].as_array() {
+            x.insert(seq, a.iter().map(|f| f.as_f64().unwrap()).collect());
+        } else if let Some(c) = v["u"].as_f64() {
+            cmd.insert(seq, c);
+        }
+    }
+    (x, cmd)
+}
+
+/// y of `afc sim`'s trajectory, by step.
+fn sim_y(dir: &Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "y").unwrap();
+    lines.map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect()
+}
+
+/// A candump -L capture running beside a run.
+struct Candump(Child, PathBuf);
+
+impl Candump {
+    fn start(path: PathBuf) -> Candump {
+        // At a real-time priority with a large socket buffer: the loops it watches busy-poll.
+        let child = Command::new("chrt")
+            .args(["-f", "95", "candump", "-L", "-r", "8000000", "vcan0"])
+            .stdout(std::fs::File::create(&path).unwrap())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("candump (can-utils) must be installed for the CAN tests");
+        std::thread::sleep(Duration::from_millis(200));
+        Candump(child, path)
+    }
+    fn stop(mut self) -> Vec<(f64, u32, Vec<u8>)> {
+        std::thread::sleep(Duration::from_millis(300));
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGINT) };
+        let _ = self.0.wait();
+        parse_candump(&std::fs::read_to_string(&self.1).unwrap())
+    }
+}
+
+/// `(time) iface ID#DATA` lines: (time, id, data).
+fn parse_candump(text: &str) -> Vec<(f64, u32, Vec<u8>)> {
+    text.lines()
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            let t: f64 = it.next()?.trim_matches(|c| c == '(' || c == ')').parse().ok()?;
+            let _iface = it.next()?;
+            let (id, data) = it.next()?.split_once('#')?;
+            let id = u32::from_str_radix(id, 16).ok()?;
+            let data = (0..data.len() / 2).map(|i| u8::from_str_radix(&data[2 * i..2 * i + 2], 16).unwrap()).collect();
+            Some((t, id, data))
+        })
+        .collect()
+}
+
+const N: u32 = 1; // node id of configs/vcan-pendulum.toml
+
+#[test]
+fn lockstep_over_can_matches_the_simulator_with_one_sample_of_delay_and_the_bus_trace_shows_every_cycle() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "lock", &[], "");
+    let dump = Candump::start(out.with_file_name("candump.log"));
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "2"], &[]), true);
+    let frames = dump.stop();
+    let s = sim(&cfg, &out.with_file_name("sim"));
+    let cycles = u(&run["cycles"]);
+    assert_eq!(cycles, 2000);
+    assert!(causes(&run).is_empty(), "{:?}", run["faults"]);
+    assert_eq!(run["can"]["first_fault"], Value::Null);
+    assert_eq!(u(&run["rt_allocations"]), 0);
+
+    // 1. Against `afc sim` at command_delay = 1, cycle by cycle. The only differences: the
+    //    position crosses the bus in whole increments (2 pi / 2^20 rad, 6.0e-6), the velocity
+    //    in increments per second, and the torque in per mille of the rated 10 N m (0.01 N m,
+    //    up to 0.005 N m of rounding). The closed loop keeps those perturbations bounded: the
+    //    bound below is about 20 times the encoder step; measured 3e-5 rad.
+    let (x, cmd) = logged(&run);
+    let y = sim_y(&out.with_file_name("sim"));
+    assert_eq!(x.len() as u64, cycles, "the logger got every state in lockstep");
+    let mut worst: f64 = 0.0;
+    for k in 0..cycles {
+        let d = (x[&k][0] - y[k as usize]).abs();
+        worst = worst.max(d);
+    }
+    eprintln!("max |y_can - y_sim| over {cycles} cycles: {worst:.3e} rad");
+    assert!(worst < 1.2e-4, "CAN lockstep left the simulator by {worst} rad");
+    assert!(worst > 0.0, "quantisation must show: identical runs mean the bus was bypassed");
+    let (a, b) = (run["max_abs_e"].as_f64().unwrap(), s["max_abs_e"].as_f64().unwrap());
+    assert!((a - b).abs() <= 0.02 * b, "max |e|: CAN {a} vs sim {b}");
+
+    // 2. The bus trace: per cycle SYNC, then TPDO1 and TPDO2, then RPDO1 with the command of
+    //    that cycle; the master's heartbeat at its period.
+    let first = u(&run["can"]["counters"]["first_cycle_sync"]);
+    let ours: Vec<&(f64, u32, Vec<u8>)> =
+        frames.iter().filter(|f| [0x080, 0x180 + N, 0x280 + N, 0x200 + N].contains(&f.1)).collect();
+    let syncs: Vec<usize> = ours.iter().enumerate().filter(|(_, f)| f.1 == 0x080).map(|(i, _)| i).collect();
+    assert!(syncs.len() as u64 >= first + cycles, "{} SYNCs in the capture", syncs.len());
+    let per_mille = 10_000.0 * 1e-6; // N m per per-mille step (rated 10 N m, gear 1)
+    for k in 0..cycles {
+        let at = syncs[(first + k) as usize];
+        let ids: Vec<u32> = ours[at..at + 4].iter().map(|f| f.1).collect();
+        assert_eq!(ids[0], 0x080);
+        assert!(
+            ids[1..3].contains(&(0x180 + N)) && ids[1..3].contains(&(0x280 + N)) && ids[3] == 0x200 + N,
+            "cycle {k}: frames {ids:03X?}"
+        );
+        let rpdo = &ours[at + 3].2;
+        assert_eq!(rpdo.len(), 4);
+        assert_eq!(u16::from_le_bytes([rpdo[0], rpdo[1]]), 0x000F, "cycle {k}: controlword");
+        let torque = i16::from_le_bytes([rpdo[2], rpdo[3]]);
+        let expected = (cmd[&k] / per_mille).round() as i16;
+        assert_eq!(torque, expected, "cycle {k}: RPDO torque vs the command recorded for it ({})", cmd[&k]);
+    }
+    let beats: Vec<f64> = frames.iter().filter(|f| f.1 == 0x77F).map(|f| f.0).collect();
+    let mut gaps: Vec<f64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.sort_by(f64::total_cmp);
+    assert!(gaps.len() >= 5, "{} master heartbeats", beats.len());
+    let median = gaps[gaps.len() / 2];
+    assert!((0.035..0.075).contains(&median), "master heartbeat median interval {median} s (period 50 ms)");
+    assert!(frames.iter().any(|f| f.1 == 0x700 + N && f.2 == [0x05]), "the drive's heartbeat, operational");
+    // The HAL's own trace (can.trace) is in the same format and saw the same SYNCs.
+    let own = parse_candump(&std::fs::read_to_string(out.join("can.log")).unwrap());
+    let own_syncs = own.iter().filter(|f| f.1 == 0x080).count() as u64;
+    assert_eq!(own_syncs, u(&run["can"]["counters"]["syncs_sent"]), "the HAL's trace lost SYNCs");
+}
+
+#[test]
+fn real_time_run_at_50_hz_reaches_operation_enabled_and_tracks() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-servo-50hz", "rt", &[], "");
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "10"], &[]), true);
+    let base = root().join("configs/servo-thm2-50hz.toml");
+    let mut scfg = std::fs::read_to_string(&base).unwrap();
+    scfg = scfg.replace("duration = 20.0", "duration = 10.0");
+    let sim_cfg = out.with_file_name("servo-sim.toml");
+    std::fs::write(&sim_cfg, scfg).unwrap();
+    let s = sim(&sim_cfg, &out.with_file_name("sim"));
+    eprintln!(
+        "real time over CAN: misses {}, max|e| after transient {} (sim {}), tail {} (sim {})",
+        run["deadline_misses"],
+        run["max_abs_e_after_transient"],
+        s["max_abs_e_after_transient"],
+        run["max_abs_e_tail"],
+        s["max_abs_e_tail"]
+    );
+    assert_eq!(run["can"]["first_fault"], Value::Null, "{}", run["can"]);
+    assert_eq!(u(&run["cycles"]), 500);
+    // Cycles the HAL woke too late for send no SYNC; every SYNC of the loop found the drive
+    // enabled (the stop sequence's few SYNCs do not).
+    let c = &run["can"]["counters"];
+    let loop_syncs = u(&c["syncs_sent"]) - u(&c["first_cycle_sync"]);
+    let enabled = u(&run["vdrive"]["syncs_enabled"]);
+    assert!(enabled + 5 >= loop_syncs && enabled >= 400, "enabled for {enabled} of the loop's {loop_syncs} SYNCs");
+    // "Tracks", against `afc sim` of the same axis at the same rate and delay: after the
+    // transient within three times the simulated error plus 0.01 rad (this emulated machine
+    // misses cycles, each holding the last command for 20 ms), and within 5 % of the 1 rad step
+    // at the end. Not tracking (the paper's gains here) stays near 1 rad.
+    let (a, b) = (run["max_abs_e_after_transient"].as_f64().unwrap(), s["max_abs_e_after_transient"].as_f64().unwrap());
+    assert!(a <= 3.0 * b + 0.01, "max |e| after the transient: CAN {a}, sim {b}");
+    assert!(run["max_abs_e_tail"].as_f64().unwrap() < 0.05, "tail {}", run["max_abs_e_tail"]);
+    assert!(u(&run["commands_applied"]) >= 400, "{}", run["commands_applied"]);
+}
+
+#[test]
+fn a_drive_fault_with_emcy_gets_the_safe_reaction_and_a_clear_report() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "emcy", &[], "");
+    let inject = [("AFC_VDRIVE_INJECT", "fault@300:0x2310")];
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "0.6"], &inject), true);
+    let f = &run["faults"][0];
+    assert_eq!(f["cause"], "backend_error", "{}", run["faults"]);
+    assert_eq!(f["reaction"], "quick_stop");
+    assert_eq!(run["can"]["first_fault"], serde_json::json!({"kind": "emcy", "code": 0x2310, "register": 1}));
+    assert_eq!(run["vdrive"]["faults"][0]["code"], 0x2310);
+    // The fault is seen in the cycle the drive reports it: SYNC 300 is cycle 300 - first.
+    let first = u(&run["can"]["counters"]["first_cycle_sync"]);
+    // SYNC numbers count from 1 and cycle 0 is SYNC first + 1: the drive faulted at SYNC 300,
+    // its EMCY and statusword arrive in that cycle's answer.
+    assert_eq!(u(&f["cycle"]), 300 - first - 1, "{}", run["faults"]);
+    // resume = "rearm": no commands after the fault.
+    assert_eq!(u(&run["commands_applied"]), 300 - first - 1);
+}
+
+#[test]
+fn missing_tpdos_get_the_safe_reaction_after_the_allowed_cycles() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "mute", &[], "");
+    let inject = [("AFC_VDRIVE_INJECT", "mute@200:10")];
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "0.4"], &inject), true);
+    let c = &run["can"]["counters"];
+    assert_eq!(run["can"]["first_fault"]["kind"], "tpdo_timeout", "{}", run["can"]);
+    // max_missing_tpdo = 3 held measurements, the fourth missing cycle is the error.
+    assert_eq!(run["can"]["first_fault"]["cycles"], 4);
+    assert!(u(&c["tpdo_missing_cycles"]) >= 4, "{c}");
+    let f = &run["faults"][0];
+    assert_eq!(f["cause"], "backend_error");
+    let first = u(&run["can"]["counters"]["first_cycle_sync"]);
+    assert_eq!(u(&f["cycle"]), 200 - first - 1 + 3, "{}", run["faults"]);
+}
+
+#[test]
+fn garbled_duplicate_and_foreign_frames_are_rejected_and_change_nothing() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "clean", &[], "");
+    let clean = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "0.8"], &[]), true);
+    let (cfg2, out2) = test_config("vcan-pendulum", "noisy", &[], "");
+    // A flood on identifiers outside the filter, from can-utils' cangen, through the whole run:
+    // 4 000 frames/s, what the emulated guest's kernel queues carry without dropping frames of
+    // the loop (a real bus would arbitrate them by priority; vcan has no bus).
+    let floods: Vec<Child> = ["123", "7FE", "185", "602"]
+        .iter()
+        .map(|id| {
+            Command::new("cangen")
+                .args(["vcan0", "-I", id, "-L", "8", "-g", "1", "-n", "200000"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("cangen (can-utils)")
+        })
+        .collect();
+    let inject = [("AFC_VDRIVE_INJECT", "garble@100:150")];
+    let noisy = finish(spawn_run(&cfg2, &out2, &["--lockstep", "--duration", "0.8"], &inject), true);
+    let ((xa, ua), (xb, ub)) = (logged(&clean), logged(&noisy));
+    let first_diff = (0..800u64).find(|k| ua.get(k) != ub.get(k) || xa.get(k) != xb.get(k));
+    if let Some(k) = first_diff {
+        panic!(
+            "cycle {k} differs: clean x {:?} u {:?}, noisy x {:?} u {:?}; counters {}",
+            xa.get(&k),
+            ua.get(&k),
+            xb.get(&k),
+            ub.get(&k),
+            noisy["can"]["counters"]
+        );
+    }
+    for mut f in floods {
+        let _ = f.kill();
+        let _ = f.wait();
+    }
+    let c = &noisy["can"]["counters"];
+    assert_eq!(u(&c["rejected_length"]), 300, "two wrong-length frames per garbled SYNC: {c}");
+    assert_eq!(u(&c["rejected_duplicate"]), 150, "one duplicate TPDO1 per garbled SYNC: {c}");
+    assert_eq!(u(&c["foreign_frames"]), 0, "the kernel filter let foreign frames through: {c}");
+    assert!(causes(&noisy).is_empty(), "{:?}", noisy["faults"]);
+    for &key in afc_config::METRICS {
+        assert_eq!(
+            noisy[key].as_f64().unwrap().to_bits(),
+            clean[key].as_f64().unwrap().to_bits(),
+            "{key}: noisy {} vs clean {}",
+            noisy[key],
+            clean[key]
+        );
+    }
+}
+
+#[test]
+fn error_frames_are_decoded_counted_and_bus_off_stops_the_drive() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "errf", &[], "");
+    let mut child = spawn_run(&cfg, &out, &["--lockstep", "--duration", "60"], &[]);
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    // Wait until the HAL has activated the drive (its preflight report is printed before).
+    let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    let t = Instant::now();
+    let mut enabled = false;
+    while t.elapsed() < Duration::from_secs(60) && !enabled {
+        if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100))
+            && id == 0x180 + N
+            && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27
+        {
+            enabled = true;
+        }
+    }
+    assert!(enabled, "the drive never reported operation enabled");
+    std::thread::sleep(Duration::from_millis(200));
+    // Five controller warnings (CAN_ERR_CRTL, RX warning), then bus-off (CAN_ERR_BUSOFF).
+    for _ in 0..5 {
+        bus.send_error_frame(0x04, &[0, 0x04, 0, 0, 0, 0, 0, 0]).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    bus.send_error_frame(0x40, &[0; 8]).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    let log: Vec<String> = rx.try_iter().collect();
+    let run: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {log:?}"));
+    let c = &run["can"]["counters"];
+    assert_eq!(u(&c["error_frames"]), 6, "{c}");
+    assert_eq!(u(&c["last_error_class"]), 0x40);
+    assert_eq!(run["can"]["first_fault"]["kind"], "bus_off", "{}", run["can"]);
+    assert_eq!(
+        causes(&run),
+        vec!["backend_error".to_string()],
+        "warnings are counted, bus-off stops: {}",
+        run["faults"]
+    );
+    assert!(log.iter().any(|l| l.contains("BusOff")), "the HAL names the fault: {log:?}");
+}
+
+#[test]
+fn a_killed_hal_leaves_the_drive_to_fault_by_itself() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-pendulum", "kill", &[("spawn = true", "spawn = false")], "");
+    std::fs::create_dir_all(&out).unwrap();
+    let vout = out.with_file_name("vdrive");
+    let mut drive = Reaped(
+        afc()
+            .args(["vdrive", "--iface", "vcan0", "--node-id", "1", "--out"])
+            .arg(&vout)
+            .arg(&cfg)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let mut line = String::new();
+    BufReader::new(drive.0.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert!(line.starts_with("READY vdrive"), "{line}");
+    let dump = Candump::start(out.with_file_name("candump.log"));
+    let run = spawn_run(&cfg, &out, &["--lockstep", "--duration", "600"], &[]);
+    // Once the drive is enabled, kill the HAL without a chance to stop the drive.
+    let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    let t = Instant::now();
+    let mut enabled = false;
+    while t.elapsed() < Duration::from_secs(60) && !enabled {
+        if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100)) {
+            enabled = id == 0x180 + N && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27;
+        }
+    }
+    assert!(enabled);
+    std::thread::sleep(Duration::from_millis(300));
+    let hal = find_pid("hal", &cfg).expect("the HAL process");
+    unsafe { libc::kill(hal, libc::SIGKILL) };
+    let status = run.wait_with_output().unwrap().status;
+    assert!(!status.success(), "afc run reports the HAL's death");
+    std::thread::sleep(Duration::from_millis(1000));
+    unsafe { libc::kill(drive.0.id() as i32, libc::SIGTERM) };
+    assert!(drive.0.wait().unwrap().success());
+    let frames = dump.stop();
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(vout.join("vdrive-report.json")).unwrap()).unwrap();
+    let code = u(&report["faults"][0]["code"]);
+    assert!(code == 0x8130 || code == 0x8250, "the drive's own watchdog: fault 0x{code:04X}");
+    assert_eq!(report["final_state"], "Fault");
+    let emcy = frames.iter().find(|f| f.1 == 0x080 + N).expect("an EMCY frame on the bus");
+    assert_eq!(u16::from_le_bytes([emcy.2[0], emcy.2[1]]) as u64, code);
+}
+
+/// A child killed when the test ends, passed or failed: a stray drive would answer the next test.
+struct Reaped(Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn find_pid(role: &str, cfg: &Path) -> Option<i32> {
+    let needle = format!("\0{role}\0{}\0", cfg.display());
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        if let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline"))
+            && format!("\0{}", String::from_utf8_lossy(&cmd)).contains(&needle)
+        {
+            return Some(pid);
+        }
+    }
+    None
+}
