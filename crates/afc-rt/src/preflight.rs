@@ -150,8 +150,10 @@ pub fn report(wanted_priority: Option<u8>) -> Report {
     });
     let irqs = irq_threads();
     if rt || !irqs.is_empty() {
-        let below: Vec<&(String, i32)> =
-            irqs.iter().filter(|(_, p)| wanted_priority.is_some_and(|w| (*p as i64) < w as i64)).collect();
+        let below: Vec<&(String, i32)> = irqs
+            .iter()
+            .filter(|(n, p)| n.contains("can") && wanted_priority.is_some_and(|w| (*p as i64) < w as i64))
+            .collect();
         let can: Vec<String> =
             irqs.iter().filter(|(n, _)| n.contains("can")).map(|(n, p)| format!("{n}={p}")).collect();
         items.push(Item {
@@ -163,14 +165,81 @@ pub fn report(wanted_priority: Option<u8>) -> Report {
                 irqs.iter().map(|i| i.1).max().unwrap_or(0),
                 if can.is_empty() { String::new() } else { format!(", CAN: {}", can.join(" ")) }
             ),
-            warning: (!below.is_empty() && !can.is_empty()).then(|| {
+            warning: (!below.is_empty()).then(|| {
                 "a CAN interrupt thread runs below the HAL's priority: raise it (chrt -f -p PRIO PID) or the bus waits for the loop".into()
             }),
         });
     } else {
         items.push(Item { name: "IRQ threads", value: "not threaded (not PREEMPT_RT)".into(), warning: None });
     }
+    let cans = can_interfaces();
+    let usb: Vec<&str> = cans.iter().filter(|c| c.usb).map(|c| c.name.as_str()).collect();
+    items.push(Item {
+        name: "CAN interfaces",
+        value: if cans.is_empty() {
+            "none".into()
+        } else {
+            cans.iter()
+                .map(|c| {
+                    format!(
+                        "{} ({}, {}, txqueuelen {})",
+                        c.name,
+                        if c.up { "up" } else { "DOWN" },
+                        c.kind,
+                        c.txqueuelen.map_or("?".into(), |q| q.to_string())
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        },
+        warning: (!usb.is_empty()).then(|| {
+            format!(
+                "{} on USB: a USB CAN adapter adds about a millisecond of latency per frame; prefer a PCIe or on-board controller for 1 kHz",
+                usb.join(", ")
+            )
+        }),
+    });
     Report { items }
+}
+
+/// A CAN network interface, from /sys/class/net.
+#[derive(Debug, Clone)]
+pub struct CanInterface {
+    pub name: String,
+    pub up: bool,
+    /// "virtual" (vcan), "USB" or "on board / PCI".
+    pub kind: &'static str,
+    pub usb: bool,
+    pub txqueuelen: Option<u64>,
+}
+
+/// The CAN interfaces of this machine (ARPHRD_CAN = 280).
+pub fn can_interfaces() -> Vec<CanInterface> {
+    let mut v = Vec::new();
+    let Ok(dir) = std::fs::read_dir("/sys/class/net") else { return v };
+    for e in dir.flatten() {
+        let p = e.path();
+        let read = |f: &str| std::fs::read_to_string(p.join(f)).ok().map(|s| s.trim().to_string());
+        if read("type").as_deref() != Some("280") {
+            continue;
+        }
+        let device = std::fs::canonicalize(p.join("device")).ok();
+        let usb = device.as_ref().is_some_and(|d| d.to_string_lossy().contains("/usb"));
+        let kind = match (&device, usb) {
+            (None, _) => "virtual",
+            (_, true) => "USB",
+            _ => "on board / PCI",
+        };
+        v.push(CanInterface {
+            name: e.file_name().to_string_lossy().into_owned(),
+            up: read("operstate").is_some_and(|s| s != "down"),
+            kind,
+            usb,
+            txqueuelen: read("tx_queue_len").and_then(|s| s.parse().ok()),
+        });
+    }
+    v.sort_by(|a, b| a.name.cmp(&b.name));
+    v
 }
 
 fn yes(b: bool) -> &'static str {

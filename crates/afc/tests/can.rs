@@ -477,3 +477,55 @@ fn find_pid(role: &str, cfg: &Path) -> Option<i32> {
     }
     None
 }
+
+#[test]
+fn a_timing_audit_over_can_measures_the_bus_without_energising_the_motor() {
+    let Some(_g) = serial() else { return };
+    let (cfg, out) = test_config("vcan-servo-50hz", "audit", &[], "");
+    let o = afc()
+        .args(["latency", "audit", "--cycles", "100", "--block", "25", "--json", "--out"])
+        .arg(&out)
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("CAN SYNC jitter") && stderr.contains("not energised"), "{stderr}");
+    let doc: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let c = &doc["can"];
+    assert_eq!(c["energised"], false);
+    assert_eq!(c["drive_enabled_syncs"], 0, "the audit enabled the drive: {c}");
+    // The counts the SYNCs imply: every interval between two SYNCs is jitter or a gap (the
+    // floor blocks); each jitter interval has an RPDO margin or counts as one without; each SYNC
+    // answered by both TPDOs has a SYNC-to-TPDO latency.
+    let syncs = u(&c["syncs"]);
+    assert_eq!(syncs, u(&c["counters"]["syncs_sent"]), "the monitor saw every SYNC the master sent");
+    assert_eq!(u(&c["sync_jitter"]["count"]) + u(&c["sync_gaps"]) + 1, syncs, "{c}");
+    assert_eq!(u(&c["rpdo_margin"]["count"]) + u(&c["cycles_without_rpdo"]), u(&c["sync_jitter"]["count"]), "{c}");
+    let missing = u(&c["counters"]["tpdo_missing_cycles"]);
+    assert!(u(&c["sync_to_tpdo"]["count"]) + missing >= syncs - 1, "{c}");
+    // 100 pipeline cycles in blocks of 25 periods: three floor blocks in between are gaps.
+    assert!(u(&c["sync_gaps"]) >= 3, "{c}");
+    assert!(f64_of(&c["sync_to_tpdo"]["p50_us"]) > 0.0);
+}
+
+fn f64_of(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+#[test]
+fn real_time_at_1_khz_over_native_vcan() {
+    let Some(_g) = serial() else { return };
+    if std::env::var("AFC_IN_VCAN_GUEST").is_ok() {
+        eprintln!(
+            "skipping: 1 kHz in real time needs native vcan; software emulation is ~25x slower (see the 50 Hz test)"
+        );
+        return;
+    }
+    let (cfg, out) = test_config("vcan-pendulum", "rt1k", &[], "");
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "5"], &[]), true);
+    let s = sim(&cfg, &out.with_file_name("sim"));
+    assert_eq!(run["can"]["first_fault"], Value::Null, "{}", run["can"]);
+    let (a, b) = (run["max_abs_e"].as_f64().unwrap(), s["max_abs_e"].as_f64().unwrap());
+    assert!(a <= 3.0 * b + 0.01, "max |e|: CAN {a}, sim {b}");
+}

@@ -42,6 +42,9 @@ pub struct MonitorReport {
     pub rpdo_margin: Stats,
     /// SYNC intervals that had no RPDO in them.
     pub cycles_without_rpdo: u64,
+    /// SYNC intervals longer than ten periods (the loop paused: floor blocks of an audit, the
+    /// boot); not counted as jitter.
+    pub sync_gaps: u64,
     pub error_frames: u64,
     pub trace: Option<String>,
 }
@@ -165,10 +168,15 @@ fn watch(
         if id == s.sync_id {
             r.syncs += 1;
             if let Some(prev) = last_sync {
-                jitter.record(ts.saturating_sub(prev).abs_diff(period));
-                match last_rpdo {
-                    Some(rp) if rp >= prev => margin.record(ts.saturating_sub(rp)),
-                    _ => r.cycles_without_rpdo += 1,
+                let interval = ts.saturating_sub(prev);
+                if interval > 10 * period {
+                    r.sync_gaps += 1;
+                } else {
+                    jitter.record(interval.abs_diff(period));
+                    match last_rpdo {
+                        Some(rp) if rp >= prev => margin.record(ts.saturating_sub(rp)),
+                        _ => r.cycles_without_rpdo += 1,
+                    }
                 }
             }
             last_sync = Some(ts);

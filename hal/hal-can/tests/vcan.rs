@@ -149,8 +149,11 @@ struct DriveThread {
 
 impl DriveThread {
     fn start(node: u8) -> DriveThread {
+        Self::start_on("vcan0", node)
+    }
+    fn start_on(iface: &str, node: u8) -> DriveThread {
         let s = DriveSettings {
-            iface: "vcan0".into(),
+            iface: iface.into(),
             node,
             counts_per_rev: 4096,
             gear_ratio: 10.0,
@@ -306,4 +309,57 @@ fn the_master_drives_a_servo_emulated_by_python_canopen() {
     assert!(positions.windows(2).all(|w| w[1] >= w[0]), "{positions:?}");
     assert!(positions[39] > 0.0, "{positions:?}");
     assert_eq!(counters.rejected_length + counters.rejected_duplicate, 0, "{counters:?}");
+}
+
+fn sh(cmd: &str) -> bool {
+    std::process::Command::new("sh").args(["-c", cmd]).status().is_ok_and(|s| s.success())
+}
+
+#[test]
+fn a_full_transmit_queue_is_counted_and_not_fatal() {
+    if !bus_or_skip() {
+        return;
+    }
+    // A second bus whose transmit queue we can fill: vcan1 behind a token bucket that drops what
+    // exceeds it, so the master's sends fail with ENOBUFS as on a saturated real controller.
+    let _ = sh("ip link del vcan1 2>/dev/null");
+    assert!(sh("ip link add dev vcan1 type vcan && ip link set up vcan1"), "creating vcan1 (root, vcan module)");
+    let node = NEXT_NODE.fetch_add(1, Ordering::Relaxed);
+    let drive = DriveThread::start_on("vcan1", node);
+    let mut s = settings(node, true);
+    s.iface = "vcan1".into();
+    s.lockstep_wait = Duration::from_millis(20);
+    let mut hal = CanHal::open(s).unwrap();
+    hal.activate().unwrap();
+    let mut m = Measurement::default();
+    for k in 0..20 {
+        hal.read(k, &mut m).unwrap();
+        hal.write(k, 0.1).unwrap();
+    }
+    assert_eq!(hal.counters().tx_enobufs, 0);
+    assert!(sh("tc qdisc add dev vcan1 root tbf rate 8kbit burst 64 limit 64"), "tc tbf on vcan1 (iproute2, sch_tbf)");
+    let mut errors = 0;
+    for k in 20..120 {
+        // Every call returns: a send that did not fit is counted and the frame is gone.
+        if hal.read(k, &mut m).is_err() {
+            errors += 1;
+        }
+        let _ = hal.write(k, 0.1);
+    }
+    let c = *hal.counters();
+    assert!(c.tx_enobufs > 0, "{c:?}");
+    assert_eq!(c.tx_errors, 0, "only ENOBUFS: {c:?}");
+    assert!(errors > 0, "dropped SYNCs mean missing TPDOs, reported as errors");
+    // The queue drains: the master recovers after a safe stop and a new activation.
+    assert!(sh("tc qdisc del dev vcan1 root"));
+    hal.safe_stop().unwrap();
+    hal.activate().unwrap_or_else(|e| panic!("re-activation after the queue drained: {e:?}"));
+    for k in 120..130 {
+        hal.read(k, &mut m).unwrap();
+        hal.write(k, 0.1).unwrap();
+    }
+    drop(hal);
+    drop(drive);
+    let _ = sh("ip link del vcan1");
+    eprintln!("ENOBUFS counted: {}, errors returned: {errors}", c.tx_enobufs);
 }

@@ -86,6 +86,11 @@ pub struct AuditArgs {
     /// Test only: make the controller stall (EVERY:PERIODS, see `afc controller`).
     #[arg(long, hide = true)]
     pub inject_stall: Option<String>,
+    /// CAN backend: enable the drive's power stage during the audit. By default an audit never
+    /// energises the motor: the bus runs the full cycle (SYNC, TPDOs, RPDO) with the drive in
+    /// switch-on disabled and the target torque 0.
+    #[arg(long)]
+    pub energise: bool,
 }
 
 pub fn run(cmd: LatencyCommand) -> Result<ExitCode> {
@@ -204,6 +209,10 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
     if let Some(s) = &a.inject_stall {
         cmd.arg("--inject-stall").arg(s);
     }
+    let is_can = rt.hal_backend == "can";
+    if is_can && !a.energise {
+        cmd.arg("--no-energise");
+    }
     let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().context("starting afc run")?;
     let start = Instant::now();
     let tty = std::io::stderr().is_terminal();
@@ -264,6 +273,21 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
     doc["sched_priority"] = hal["sched_priority"].clone();
     doc["miss_runs"] = hal["miss_runs"].clone();
     doc["rt_allocations"] = run["rt_allocations"].clone();
+    if is_can {
+        // Bus timing from the kernel's receive timestamps (the HAL's monitor socket).
+        let m = &hal["can"]["monitor"];
+        doc["can"] = json!({
+            "energised": hal["can"]["energised"],
+            "sync_jitter": m["sync_jitter"],
+            "sync_to_tpdo": m["sync_to_tpdo"],
+            "rpdo_margin": m["rpdo_margin"],
+            "syncs": m["syncs"],
+            "sync_gaps": m["sync_gaps"],
+            "cycles_without_rpdo": m["cycles_without_rpdo"],
+            "drive_enabled_syncs": run["vdrive"]["syncs_enabled"],
+            "counters": hal["can"]["counters"],
+        });
+    }
 
     if let Some(s) = &a.inject_stall {
         let (every, periods) = parse_stall(s)?;
@@ -327,6 +351,34 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
 
     let mut text = String::from("\n");
     text.push_str(&table(&doc));
+    if let Some(c) = doc.get("can") {
+        for (key, label) in [
+            ("sync_jitter", "CAN SYNC jitter"),
+            ("sync_to_tpdo", "CAN SYNC to TPDOs"),
+            ("rpdo_margin", "CAN RPDO to SYNC"),
+        ] {
+            let m = &c[key];
+            text.push_str(&format!(
+                "{:<22} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
+                label,
+                m["count"],
+                f(&m["min_us"]),
+                f(&m["avg_us"]),
+                f(&m["p50_us"]),
+                f(&m["p99_us"]),
+                f(&m["p999_us"]),
+                f(&m["p9999_us"]),
+                f(&m["max_us"])
+            ));
+        }
+        text.push_str(&format!(
+            "CAN: kernel timestamps of {} SYNCs ({} gaps at floor blocks, {} cycles without RPDO); motor {}\n",
+            c["syncs"],
+            c["sync_gaps"],
+            c["cycles_without_rpdo"],
+            if c["energised"] == true { "ENERGISED" } else { "not energised (switch-on disabled, torque 0)" }
+        ));
+    }
     text.push_str(&format!(
         "pipeline / floor wake-up: p50 {:.2}x, p99 {:.2}x\n",
         f(&doc["ratio_wakeup_p50"]),

@@ -38,6 +38,9 @@ pub struct RunArgs {
     /// Test only: passed to the controller (see `afc controller --help`).
     #[arg(long, hide = true)]
     pub inject_stall: Option<String>,
+    /// CAN backend: never enable the drive's power stage (passed to the HAL; timing audits).
+    #[arg(long)]
+    pub no_energise: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,6 +81,7 @@ struct Launcher {
     ready_timeout: Duration,
     floor_block: u64,
     inject_stall: Option<String>,
+    no_energise: bool,
 }
 
 impl Launcher {
@@ -92,6 +96,9 @@ impl Launcher {
                 cmd.arg("--cycles").arg(self.cycles.to_string());
                 if self.floor_block > 0 {
                     cmd.arg("--floor-block").arg(self.floor_block.to_string());
+                }
+                if self.no_energise {
+                    cmd.arg("--no-energise");
                 }
             }
             Role::Controller => {
@@ -215,6 +222,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         ready_timeout: Duration::from_secs_f64(rt.ready_timeout),
         floor_block: args.floor_block,
         inject_stall: args.inject_stall.clone(),
+        no_energise: args.no_energise,
     };
     if let Some(s) = &args.inject_stall {
         super::controller::parse_stall(s)?;
