@@ -70,7 +70,12 @@ fn injected_stalls_are_found_and_the_counts_add_up() {
     for m in ["compute", "ipc", "state_to_controller", "command_back"] {
         assert_eq!(u(&p[m]["count"]), cycles - misses, "{m}");
     }
-    assert_eq!(u(&p["end_to_end"]["count"]), cycles - misses + u(&d["late_answers"]));
+    // Every answer has an end-to-end latency: the on-time ones and the late ones whose due time
+    // is still known (all but those of a controller held up for thousands of cycles).
+    assert_eq!(
+        u(&p["end_to_end"]["count"]),
+        cycles - misses + u(&d["late_answers"]) - u(&d["late_answers_unmeasured"])
+    );
     assert!(u(&d["floor"]["wakeup"]["count"]) > 0 && u(&d["floor"]["wakeup"]["count"]) <= 3000);
     for key in ["count", "min_us", "avg_us", "p50_us", "p99_us", "p999_us", "p9999_us", "max_us"] {
         assert!(d["floor"]["wakeup"][key].is_number(), "floor.wakeup.{key}");

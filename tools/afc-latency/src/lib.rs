@@ -262,6 +262,7 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
     doc["deadline_misses"] = misses.into();
     doc["overrun_cycles"] = hal["overrun_cycles"].clone();
     doc["late_answers"] = hal["late_answers"].as_array().map_or(0, |v| v.len()).into();
+    doc["late_answers_unmeasured"] = hal["late_answers_unmeasured"].clone();
     doc["pipeline_ticks"] = hal["pipeline_ticks"].clone();
     doc["overrun_events"] = hal["overrun_events"].clone();
     doc["floor_ticks"] = hal["floor_ticks"].clone();

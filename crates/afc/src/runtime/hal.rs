@@ -161,6 +161,8 @@ pub struct HalReport {
     /// Cycles whose command arrived after its deadline (discarded; each of these cycles is a
     /// miss). With the controller's own gaps, they account for every miss.
     pub late_answers: Vec<u64>,
+    /// Late answers too late for their due time to be known (see `DUE_RING`): not in `end_to_end`.
+    pub late_answers_unmeasured: u64,
     pub faults: Vec<Fault>,
     pub faults_dropped: u64,
     pub commands_applied: u64,
@@ -199,6 +201,9 @@ pub struct HalReport {
 }
 
 const MAX_RECORDS: usize = 65536;
+/// Due times kept for late answers: an answer later than this many cycles (a controller held up
+/// for seconds) is counted in `late_answers_unmeasured` instead of the end-to-end histogram.
+const DUE_RING: usize = 4096;
 
 fn reaction_name(r: SafeReaction) -> &'static str {
     match r {
@@ -307,7 +312,8 @@ pub fn run(args: HalArgs) -> Result<()> {
     let mut floor = Latency::new("floor_wakeup");
     let (mut pipeline_ticks, mut floor_ticks, mut tick, mut overrun_events) = (0u64, 0u64, 0u64, 0u64);
     // Due times of the last cycles, for the end-to-end latency of late answers.
-    let mut due_of = [0u64; 64];
+    let mut due_of = vec![0u64; DUE_RING];
+    let mut late_unmeasured = 0u64;
     let floor_block = if lockstep { 0 } else { args.floor_block };
     let mut miss_runs: Vec<MissRun> = Vec::with_capacity(MAX_RECORDS);
     let mut faults: Vec<Fault> = Vec::with_capacity(MAX_RECORDS);
@@ -422,7 +428,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         }
         let t_pub = now_ns();
         let due = if lockstep { t_pub } else { clock.due_ns(tick) };
-        due_of[(k % 64) as usize] = due;
+        due_of[(k % DUE_RING as u64) as usize] = due;
         let deadline = if lockstep { t_pub + stall_ns } else { due + deadline_ns };
 
         // Wait for this cycle's command; older ones (late answers) are discarded.
@@ -440,8 +446,10 @@ pub fn run(args: HalArgs) -> Result<()> {
                     }
                     // To its publication: the HAL reads a late answer only at its next cycle,
                     // which may be a floor block later.
-                    if k - s.seq < 64 && !lockstep {
-                        e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % 64) as usize]));
+                    if k - s.seq < DUE_RING as u64 && !lockstep {
+                        e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % DUE_RING as u64) as usize]));
+                    } else if !lockstep {
+                        late_unmeasured += 1;
                     }
                 }
             }
@@ -545,8 +553,10 @@ pub fn run(args: HalArgs) -> Result<()> {
         while let Ok(Some(s)) = cmd_sub.receive() {
             if s.version == PROTOCOL_VERSION && last_seq.is_some_and(|l| s.seq <= l) {
                 late_answers.push(s.seq);
-                if k - s.seq < 64 && !lockstep {
-                    e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % 64) as usize]));
+                if k - s.seq < DUE_RING as u64 && !lockstep {
+                    e2e.record(s.t_mono_ns.saturating_sub(due_of[(s.seq % DUE_RING as u64) as usize]));
+                } else if !lockstep {
+                    late_unmeasured += 1;
                 }
             }
         }
@@ -605,6 +615,7 @@ pub fn run(args: HalArgs) -> Result<()> {
         miss_runs,
         miss_runs_dropped,
         late_answers,
+        late_answers_unmeasured: late_unmeasured,
         faults,
         faults_dropped,
         commands_applied: applied,

@@ -442,4 +442,22 @@ fn print_human(s: &Value) {
         );
     }
     println!("  samples logged {}, lost {}, log {}", s["samples_logged"], s["samples_lost"], s["log_path"]);
+    let can = &s["can"];
+    if !can.is_null() {
+        let c = &can["counters"];
+        println!(
+            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
+            can["node_id"],
+            can["iface"].as_str().unwrap_or("?"),
+            can["drive_state"].as_str().unwrap_or("?"),
+            if can["first_fault"].is_null() { "none".to_string() } else { can["first_fault"].to_string() },
+            c["syncs_sent"],
+            c["tpdo_missing_cycles"],
+            c["rejected_length"],
+            c["rejected_duplicate"],
+            c["emcy_received"],
+            c["error_frames"],
+            c["tx_enobufs"]
+        );
+    }
 }
