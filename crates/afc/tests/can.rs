@@ -504,6 +504,9 @@ fn a_timing_audit_over_can_measures_the_bus_without_energising_the_motor() {
     assert_eq!(u(&c["rpdo_margin"]["count"]) + u(&c["cycles_without_rpdo"]), u(&c["sync_jitter"]["count"]), "{c}");
     let missing = u(&c["counters"]["tpdo_missing_cycles"]);
     assert!(u(&c["sync_to_tpdo"]["count"]) + missing >= syncs - 1, "{c}");
+    // Every cycle sends its RPDO (the command is never applied, the bus cycle is complete), so
+    // only a cycle whose RPDO came after the next SYNC has none.
+    assert!(u(&c["cycles_without_rpdo"]) <= u(&doc["deadline_misses"]), "{c}");
     // 100 pipeline cycles in blocks of 25 periods: three floor blocks in between are gaps.
     assert!(u(&c["sync_gaps"]) >= 3, "{c}");
     assert!(f64_of(&c["sync_to_tpdo"]["p50_us"]) > 0.0);
@@ -528,4 +531,23 @@ fn real_time_at_1_khz_over_native_vcan() {
     assert_eq!(run["can"]["first_fault"], Value::Null, "{}", run["can"]);
     let (a, b) = (run["max_abs_e"].as_f64().unwrap(), s["max_abs_e"].as_f64().unwrap());
     assert!(a <= 3.0 * b + 0.01, "max |e|: CAN {a}, sim {b}");
+}
+
+#[test]
+fn a_command_beyond_the_hals_torque_limit_gets_the_safe_reaction() {
+    let Some(_g) = serial() else { return };
+    // Example 1 asks for about 9 N m in its first second; the HAL's own limit is 5 N m here.
+    let (cfg, out) = test_config(
+        "vcan-pendulum",
+        "limit",
+        &[("max_torque_permille = 3000", "max_torque_permille = 3000\ntorque_limit = 5.0")],
+        "",
+    );
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "1"], &[]), true);
+    let (_, cmd) = logged(&run);
+    let first_over = (0..1000u64).find(|k| cmd.get(k).is_some_and(|u| u.abs() > 5.0)).expect("a command above 5 N m");
+    assert_eq!(run["faults"][0]["cause"], "invalid_command", "{}", run["faults"]);
+    assert_eq!(u(&run["faults"][0]["cycle"]), first_over);
+    assert_eq!(u(&run["commands_applied"]), first_over, "nothing applied from the refused command on");
+    assert_eq!(run["vdrive"]["quick_stops"], 1, "the drive was stopped: {}", run["vdrive"]);
 }

@@ -785,14 +785,16 @@ impl Hal for CanHal {
         if self.life != Lifecycle::Active {
             return Err(Error(ErrorKind::WrongState));
         }
+        if !self.s.energise {
+            // The bus cycle stays complete; the command is never applied.
+            self.send_rpdo(0x0000, 0);
+        }
         if !u.is_finite() || u.abs() > self.s.torque_limit {
             return Err(Error(ErrorKind::InvalidCommand));
         }
         let t = self.permille(u).clamp(-(self.s.max_torque_permille as i16), self.s.max_torque_permille as i16);
         if self.s.energise {
             self.send_rpdo(0x000F, t);
-        } else {
-            self.send_rpdo(0x0000, 0);
         }
         Ok(())
     }

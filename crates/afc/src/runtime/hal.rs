@@ -491,10 +491,25 @@ pub fn run(args: HalArgs) -> Result<()> {
                             in_safe = false;
                         }
                     }
-                    if !in_safe && hal.write(k, c.u).is_ok() {
-                        last_u = c.u;
-                        last_cmd_seq = c.seq;
-                        applied += 1;
+                    if !in_safe {
+                        match hal.write(k, c.u) {
+                            Ok(()) => {
+                                last_u = c.u;
+                                last_cmd_seq = c.seq;
+                                applied += 1;
+                            }
+                            // The backend's own limit (a drive's torque limit): as out of range here.
+                            Err(e) => {
+                                let cause = if e.kind() == afc_hal::ErrorKind::InvalidCommand {
+                                    Cause::InvalidCommand
+                                } else {
+                                    Cause::BackendError
+                                };
+                                fault(&mut faults, k, cause, reaction_name(rt.safe_reaction));
+                                safe_reaction(&mut hal, rt.safe_reaction, last_u);
+                                in_safe = true;
+                            }
+                        }
                     }
                 }
             }
