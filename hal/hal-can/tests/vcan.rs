@@ -152,6 +152,9 @@ impl DriveThread {
         Self::start_on("vcan0", node)
     }
     fn start_on(iface: &str, node: u8) -> DriveThread {
+        Self::start_with(iface, node, Duration::from_millis(500))
+    }
+    fn start_with(iface: &str, node: u8, rpdo_timeout: Duration) -> DriveThread {
         let s = DriveSettings {
             iface: iface.into(),
             node,
@@ -160,7 +163,7 @@ impl DriveThread {
             rated_torque_mnm: 100,
             default_period: Duration::from_millis(10),
             substeps: 1,
-            rpdo_timeout: Duration::from_millis(500),
+            rpdo_timeout,
         };
         let plant = PlantModel::Servo(Servo::new(ServoParams::default(), [0.0, 0.0]));
         let mut d = VirtualDrive::new(s, plant).unwrap();
@@ -207,9 +210,13 @@ fn a_panic_with_the_drive_enabled_still_stops_it() {
         return;
     }
     let node = NEXT_NODE.fetch_add(1, Ordering::Relaxed);
-    let drive = DriveThread::start(node);
+    // Watchdogs far longer than a panic's unwinding (a backtrace under emulation takes a second
+    // or more), so that the stop can only have come from Drop.
+    let drive = DriveThread::start_with("vcan0", node, Duration::from_secs(30));
     let r = std::panic::catch_unwind(|| {
-        let mut hal = CanHal::open(settings(node, true)).unwrap();
+        let mut s = settings(node, true);
+        s.consumer_timeout_ms = 30_000;
+        let mut hal = CanHal::open(s).unwrap();
         hal.activate().unwrap();
         let mut m = Measurement::default();
         for k in 0..50 {
