@@ -314,12 +314,13 @@ fn stopped_logger_never_stalls_the_loop_and_counts_its_losses() {
     signal(logger, libc::SIGCONT);
     let run = finish(child);
     let hal = read_json(&out.join("hal-report.json"));
-    // A publisher blocked by the logger would stall the HAL for the whole 200 ms: a run of
-    // ~200 overdue cycles. None may come anywhere near that. (The HAL also reports how long each
-    // cycle's publishing took, `publish`, for whoever wants to look.)
+    // The only way a logger can hold up the HAL is a blocking publish: it would take the whole
+    // 200 ms of the stop. Measured directly: the longest publishing of any cycle. (Runs of misses
+    // are no evidence either way on this VM: its RT throttling and preemption alone produced runs
+    // of 110-177 cycles in a CI run, a second apart, with publishing never above 6 ms.)
     assert!(u(&hal["publish"]["count"]) > 3000);
-    let longest = miss_runs(&hal).iter().map(|r| r.1).max().unwrap_or(0);
-    assert!(longest < 150, "the HAL stalled for {longest} cycles");
+    let publish_max_ms = hal["publish"]["max_us"].as_f64().unwrap() / 1000.0;
+    assert!(publish_max_ms < 100.0, "publishing blocked for {publish_max_ms} ms while the logger was stopped");
     assert_eq!(u(&hal["cycles"]), 4000);
     // The logger's own count of what it lost equals what is missing from its file.
     let lost = u(&run["samples_lost"]);
