@@ -15,7 +15,8 @@
 //!
 //! Test hooks (manufacturer objects): 0x2001 (u16, write) faults the drive with that EMCY code;
 //! 0x2002 (u32) mutes the TPDOs for that many SYNCs; 0x2003 (u32) sends, for that many SYNCs, a
-//! frame of the wrong length on each TPDO COB-ID before the TPDOs and a duplicate TPDO1 after them.
+//! frame of the wrong length on each TPDO COB-ID before the TPDOs and a duplicate TPDO1 right after
+//! the first.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -599,8 +600,7 @@ impl VirtualDrive {
             let _ = self.bus.send(cob::TPDO1 + n, &[0xEE; 3]);
             let _ = self.bus.send(cob::TPDO2 + n, &[0xEE; 7]);
         }
-        let mut first = None;
-        for (comm, map) in [(0x1800u16, 0x1A00u16), (0x1801, 0x1A01)] {
+        for (i, (comm, map)) in [(0x1800u16, 0x1A00u16), (0x1801, 0x1A01)].into_iter().enumerate() {
             let c = self.get(comm, 1);
             if c & 0x8000_0000 != 0 || !(1..=240).contains(&self.get(comm, 2)) {
                 continue;
@@ -613,12 +613,10 @@ impl VirtualDrive {
                 at += nb;
             }
             let _ = self.bus.send(c & 0x7FF, &buf[..at]);
-            if first.is_none() {
-                first = Some((c & 0x7FF, buf, at));
+            // The duplicate comes before TPDO2, inside the cycle the master is waiting for.
+            if garble && i == 0 {
+                let _ = self.bus.send(c & 0x7FF, &buf[..at]);
             }
-        }
-        if garble && let Some((id, buf, len)) = first {
-            let _ = self.bus.send(id, &buf[..len]);
         }
     }
 }
