@@ -215,13 +215,16 @@ fn lockstep_over_can_matches_the_simulator_with_one_sample_of_delay_and_the_bus_
         let expected = (cmd[&k] / per_mille).round() as i16;
         assert_eq!(torque, expected, "cycle {k}: RPDO torque vs the command recorded for it ({})", cmd[&k]);
     }
-    let beats: Vec<f64> = frames.iter().filter(|f| f.1 == 0x77F).map(|f| f.0).collect();
-    let mut gaps: Vec<f64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
-    gaps.sort_by(f64::total_cmp);
-    assert!(gaps.len() >= 5, "{} master heartbeats", beats.len());
-    let median = gaps[gaps.len() / 2];
-    assert!((0.035..0.075).contains(&median), "master heartbeat median interval {median} s (period 50 ms)");
-    assert!(frames.iter().any(|f| f.1 == 0x700 + N && f.2 == [0x05]), "the drive's heartbeat, operational");
+    // Heartbeats: the master's (0x77F) and the drive's (operational, 0x05), both at 50 ms; the
+    // median interval, since this shared VM delays single frames.
+    for (id, who) in [(0x77F, "master"), (0x700 + N, "drive")] {
+        let beats: Vec<f64> = frames.iter().filter(|f| f.1 == id && f.2 == [0x05]).map(|f| f.0).collect();
+        let mut gaps: Vec<f64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
+        gaps.sort_by(f64::total_cmp);
+        assert!(gaps.len() >= 5, "{} {who} heartbeats", beats.len());
+        let median = gaps[gaps.len() / 2];
+        assert!((0.035..0.075).contains(&median), "{who} heartbeat median interval {median} s (period 50 ms)");
+    }
     // The HAL's own trace (can.trace) is in the same format and saw the same SYNCs.
     let own = parse_candump(&std::fs::read_to_string(out.join("can.log")).unwrap());
     let own_syncs = own.iter().filter(|f| f.1 == 0x080).count() as u64;
