@@ -15,6 +15,9 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+mod common;
+use common::{afc, pid_of, root, spawn_run, u};
+
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn serial() -> Option<std::sync::MutexGuard<'static, ()>> {
@@ -31,43 +34,10 @@ fn serial() -> Option<std::sync::MutexGuard<'static, ()>> {
     None
 }
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 /// A copy of a shipped config with its own deployment name, `replace` applied, `extra` appended.
 fn test_config(base: &str, name: &str, replace: &[(&str, &str)], extra: &str) -> (PathBuf, PathBuf) {
-    let deployment = format!("c-{name}-{}", std::process::id());
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let mut text = std::fs::read_to_string(root().join("configs").join(format!("{base}.toml"))).unwrap();
-    for (a, b) in replace {
-        assert!(text.contains(a), "{base}.toml has no `{a}`");
-        text = text.replace(a, b);
-    }
-    let cfg = dir.join("config.toml");
-    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n{extra}\n")).unwrap();
-    (cfg, dir.join("run"))
-}
-
-fn afc() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_afc"))
-}
-
-fn spawn_run(cfg: &Path, out: &Path, args: &[&str], env: &[(&str, &str)]) -> Child {
-    afc()
-        .arg("run")
-        .arg(cfg)
-        .arg("--out")
-        .arg(out)
-        .arg("--json")
-        .args(args)
-        .envs(env.iter().copied())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    let (cfg, out, _) = common::test_config("c", base, name, replace, extra);
+    (cfg, out)
 }
 
 /// The run's JSON summary; `ok`: whether it must have succeeded.
@@ -84,10 +54,6 @@ fn sim(cfg: &Path, out: &Path) -> Value {
     let o = afc().args(["sim", "--json", "--no-plots", "--out"]).arg(out).arg(cfg).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
-}
-
-fn u(v: &Value) -> u64 {
-    v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
 }
 
 fn causes(run: &Value) -> Vec<String> {
@@ -442,7 +408,7 @@ fn a_killed_hal_leaves_the_drive_to_fault_by_itself() {
     }
     assert!(enabled);
     std::thread::sleep(Duration::from_millis(300));
-    let hal = find_pid("hal", &cfg).expect("the HAL process");
+    let hal = pid_of("hal", &cfg).expect("the HAL process");
     unsafe { libc::kill(hal, libc::SIGKILL) };
     let status = run.wait_with_output().unwrap().status;
     assert!(!status.success(), "afc run reports the HAL's death");
@@ -469,19 +435,6 @@ impl Drop for Reaped {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
-}
-
-fn find_pid(role: &str, cfg: &Path) -> Option<i32> {
-    let needle = format!("\0{role}\0{}\0", cfg.display());
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
-        if let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline"))
-            && format!("\0{}", String::from_utf8_lossy(&cmd)).contains(&needle)
-        {
-            return Some(pid);
-        }
-    }
-    None
 }
 
 #[test]

@@ -11,44 +11,22 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+mod common;
+use common::{afc, pid_of, root, u};
+
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 /// A copy of a shipped config with its own deployment name and extra TOML appended.
 fn test_config(base: &str, name: &str, extra: &str) -> (PathBuf, PathBuf, String) {
-    let deployment = format!("t-{name}-{}", std::process::id());
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&deployment);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let text = std::fs::read_to_string(root().join("configs").join(format!("{base}.toml"))).unwrap();
-    let cfg = dir.join("config.toml");
-    std::fs::write(&cfg, format!("{text}\n[deployment]\nname = \"{deployment}\"\n{extra}\n")).unwrap();
-    (cfg, dir.join("run"), deployment)
-}
-
-fn afc() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_afc"))
+    common::test_config("t", base, name, &[], extra)
 }
 
 fn spawn_run(cfg: &Path, out: &Path, args: &[&str]) -> Child {
-    afc()
-        .arg("run")
-        .arg(cfg)
-        .arg("--out")
-        .arg(out)
-        .arg("--json")
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    common::spawn_run(cfg, out, args, &[])
 }
 
 fn finish(child: Child) -> Value {
@@ -60,21 +38,6 @@ fn finish(child: Child) -> Value {
 
 fn read_json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
-}
-
-/// The pid of a role process started for `cfg`, found in /proc.
-fn pid_of(role: &str, cfg: &Path) -> Option<i32> {
-    let needle = format!("\0{role}\0{}\0", cfg.display());
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
-        if let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) {
-            let cmd = format!("\0{}", String::from_utf8_lossy(&cmd));
-            if cmd.contains(&needle) {
-                return Some(pid);
-            }
-        }
-    }
-    None
 }
 
 fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
@@ -110,10 +73,6 @@ fn mcap_summary(path: &Path, stream: bool) -> Option<Value> {
         panic!("mcap-summary failed: {err}");
     }
     Some(serde_json::from_slice(&out.stdout).unwrap())
-}
-
-fn u(v: &Value) -> u64 {
-    v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
 }
 
 fn miss_runs(hal: &Value) -> Vec<(u64, u64)> {

@@ -223,6 +223,26 @@ pub struct CanHal {
     heartbeat: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
 }
 
+/// Takes a decoded TPDO into this cycle's slot, or counts why not: a second one in the cycle (or
+/// one outside a cycle) is a duplicate, an undecodable one has the wrong length.
+fn take<T>(
+    r: Result<T, crate::FrameError>,
+    slot: &mut Option<T>,
+    in_cycle: bool,
+    received: &mut u64,
+    duplicate: &mut u64,
+    length: &mut u64,
+) {
+    match r {
+        Ok(t) if in_cycle && slot.is_none() => {
+            *received += 1;
+            *slot = Some(t);
+        }
+        Ok(_) => *duplicate += 1,
+        Err(_) => *length += 1,
+    }
+}
+
 fn io_err(e: std::io::Error) -> BootError {
     BootError::Io(e.to_string())
 }
@@ -344,24 +364,25 @@ impl CanHal {
             }
             Received::Data { id, len, data } => {
                 let d = &data[..len];
+                let c = &mut self.counters;
                 if id == cob::TPDO1 + n {
-                    match Tpdo1::decode(d) {
-                        Ok(t) if in_cycle && t1.is_none() => {
-                            self.counters.tpdo1_received += 1;
-                            *t1 = Some(t);
-                        }
-                        Ok(_) => self.counters.rejected_duplicate += 1,
-                        Err(_) => self.counters.rejected_length += 1,
-                    }
+                    take(
+                        Tpdo1::decode(d),
+                        t1,
+                        in_cycle,
+                        &mut c.tpdo1_received,
+                        &mut c.rejected_duplicate,
+                        &mut c.rejected_length,
+                    );
                 } else if id == cob::TPDO2 + n {
-                    match Tpdo2::decode(d) {
-                        Ok(t) if in_cycle && t2.is_none() => {
-                            self.counters.tpdo2_received += 1;
-                            *t2 = Some(t);
-                        }
-                        Ok(_) => self.counters.rejected_duplicate += 1,
-                        Err(_) => self.counters.rejected_length += 1,
-                    }
+                    take(
+                        Tpdo2::decode(d),
+                        t2,
+                        in_cycle,
+                        &mut c.tpdo2_received,
+                        &mut c.rejected_duplicate,
+                        &mut c.rejected_length,
+                    );
                 } else if id == cob::EMCY + n {
                     match Emcy::decode(d) {
                         Ok(e) => {

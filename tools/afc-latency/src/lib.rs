@@ -126,21 +126,25 @@ fn table(doc: &Value) -> String {
         "metric (us)", "count", "min", "avg", "p50", "p99", "p99.9", "p99.99", "max"
     ));
     for (group, key, label, _) in METRICS {
-        let m = &doc[group][key];
-        s.push_str(&format!(
-            "{:<22} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
-            label,
-            m["count"],
-            f(&m["min_us"]),
-            f(&m["avg_us"]),
-            f(&m["p50_us"]),
-            f(&m["p99_us"]),
-            f(&m["p999_us"]),
-            f(&m["p9999_us"]),
-            f(&m["max_us"])
-        ));
+        s.push_str(&row(label, &doc[group][key]));
     }
     s
+}
+
+/// One row of the table: a metric's statistics (`count`, `min_us`, ... `max_us`).
+fn row(label: &str, m: &Value) -> String {
+    format!(
+        "{:<22} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
+        label,
+        m["count"],
+        f(&m["min_us"]),
+        f(&m["avg_us"]),
+        f(&m["p50_us"]),
+        f(&m["p99_us"]),
+        f(&m["p999_us"]),
+        f(&m["p9999_us"]),
+        f(&m["max_us"])
+    )
 }
 
 fn progress(label: &str, start: Instant, expected: Duration) {
@@ -358,19 +362,7 @@ fn audit(a: AuditArgs) -> Result<ExitCode> {
             ("sync_to_tpdo", "CAN SYNC to TPDOs"),
             ("rpdo_margin", "CAN RPDO to SYNC"),
         ] {
-            let m = &c[key];
-            text.push_str(&format!(
-                "{:<22} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
-                label,
-                m["count"],
-                f(&m["min_us"]),
-                f(&m["avg_us"]),
-                f(&m["p50_us"]),
-                f(&m["p99_us"]),
-                f(&m["p999_us"]),
-                f(&m["p9999_us"]),
-                f(&m["max_us"])
-            ));
+            text.push_str(&row(label, &c[key]));
         }
         text.push_str(&format!(
             "CAN: kernel timestamps of {} SYNCs ({} gaps at floor blocks, {} cycles without RPDO); motor {}\n",
