@@ -262,24 +262,26 @@ fn stopped_controller_misses_equal_the_gap_in_answers() {
 #[test]
 fn stopped_logger_never_stalls_the_loop_and_counts_its_losses() {
     let _g = serial();
-    // A small logger buffer, so that 200 ms of a stopped logger overflows it.
+    // A small logger buffer, so that a stopped logger overflows it.
     let (cfg, out, _) = test_config("ex1-pendulum-thm2", "logstop", "[ipc]\nlogger_buffer = 64\n");
     let child = spawn_run(&cfg, &out, &["--duration", "4"]);
     wait_for_pid("hal", &cfg);
     std::thread::sleep(Duration::from_millis(1500));
     let logger = wait_for_pid("logger", &cfg);
+    // 600 ms: long enough to overflow the 64-sample buffers even if this VM freezes the HAL for
+    // a fifth of it (seen in CI: a 153-cycle stall inside a 200 ms stop left nothing to overflow).
     signal(logger, libc::SIGSTOP);
-    std::thread::sleep(Duration::from_millis(200));
+    std::thread::sleep(Duration::from_millis(600));
     signal(logger, libc::SIGCONT);
     let run = finish(child);
     let hal = read_json(&out.join("hal-report.json"));
     // The only way a logger can hold up the HAL is a blocking publish: it would take the whole
-    // 200 ms of the stop. Measured directly: the longest publishing of any cycle. (Runs of misses
+    // 600 ms of the stop. Measured directly: the longest publishing of any cycle. (Runs of misses
     // are no evidence either way on this VM: its RT throttling and preemption alone produced runs
     // of 110-177 cycles in a CI run, a second apart, with publishing never above 6 ms.)
     assert!(u(&hal["publish"]["count"]) > 3000);
     let publish_max_ms = hal["publish"]["max_us"].as_f64().unwrap() / 1000.0;
-    assert!(publish_max_ms < 100.0, "publishing blocked for {publish_max_ms} ms while the logger was stopped");
+    assert!(publish_max_ms < 200.0, "publishing blocked for {publish_max_ms} ms while the logger was stopped");
     assert_eq!(u(&hal["cycles"]), 4000);
     // The logger's own count of what it lost equals what is missing from its file.
     let lost = u(&run["samples_lost"]);
