@@ -589,6 +589,15 @@ fn validate(file: raw::File, path: &Path) -> Result<Config, ConfigError> {
     )
     .map_err(|e| err("reference", e))?;
 
+    // The CAN backend measures position and velocity only.
+    let order = plant::Plant::order(&plant.build());
+    if runtime.hal_backend == "can" && order > 2 {
+        return Err(err(
+            "hal.backend",
+            format!("the CAN backend measures position and velocity: the plant's order must be 1 or 2, got {order}"),
+        ));
+    }
+
     // [[paper]]
     let mut paper = Vec::new();
     for (i, p) in file.paper.into_iter().enumerate() {
@@ -813,16 +822,6 @@ fn validate_can(file: &raw::File, path: &Path) -> Result<CanConfig, ConfigError>
         if !(v > 0.0) {
             return Err(err(key, format!("must be > 0 s, got {v}")));
         }
-    }
-    let order = match file.plant {
-        raw::Plant::ThirdOrder { .. } => 3,
-        _ => 2,
-    };
-    if file.hal.backend == "can" && order > 2 {
-        return Err(err(
-            "hal.backend",
-            format!("the CAN backend measures position and velocity: the plant's order must be 1 or 2, got {order}"),
-        ));
     }
     if c.max_missing_tpdo > 1000 {
         return Err(err("can.max_missing_tpdo", format!("must be at most 1000, got {}", c.max_missing_tpdo)));

@@ -215,7 +215,6 @@ pub struct CanHal {
     statusword: u16,
     torque_actual: i16,
     last: Measurement,
-    have_measurement: bool,
     missing_run: u32,
     last_cw: u16,
     last_drive_hb: Option<Instant>,
@@ -265,7 +264,6 @@ impl CanHal {
             statusword: 0,
             torque_actual: 0,
             last: Measurement::default(),
-            have_measurement: false,
             missing_run: 0,
             last_cw: 0,
             last_drive_hb: None,
@@ -330,8 +328,7 @@ impl CanHal {
                     }
                     continue;
                 }
-                let (mut a, mut b) = (None, None);
-                self.handle(f, &mut a, &mut b, false);
+                self.handle_outside_cycle(f);
             }
             let left = self.s.lockstep_wait.saturating_sub(start.elapsed());
             if left.is_zero() {
@@ -418,11 +415,16 @@ impl CanHal {
         }
     }
 
-    /// Everything queued before this cycle's SYNC: TPDOs there are duplicates or stale.
-    fn drain(&mut self) {
+    /// A frame received outside a cycle's wait: a TPDO there is a duplicate or stale.
+    fn handle_outside_cycle(&mut self, f: Received) {
         let (mut t1, mut t2) = (None, None);
+        self.handle(f, &mut t1, &mut t2, false);
+    }
+
+    /// Everything queued before this cycle's SYNC.
+    fn drain(&mut self) {
         while let Ok(Some(f)) = self.bus.try_recv() {
-            self.handle(f, &mut t1, &mut t2, false);
+            self.handle_outside_cycle(f);
         }
     }
 
@@ -467,7 +469,6 @@ impl CanHal {
                     m.x[1] = b.velocity as f64 * r;
                 }
                 self.last = m;
-                self.have_measurement = true;
                 self.missing_run = 0;
                 true
             }
@@ -524,7 +525,6 @@ impl CanHal {
         };
         // Drop stale answers first.
         self.drain();
-        self.counters.unexpected_sdo = 0;
         self.bus.send(cob::SDO_RX + self.s.node as u32, &req.encode()).map_err(io_err)?;
         let until = Instant::now() + self.s.sdo_timeout;
         loop {
@@ -548,8 +548,7 @@ impl CanHal {
                     _ => self.counters.unexpected_sdo += 1,
                 }
             } else {
-                let (mut a, mut b) = (None, None);
-                self.handle(f, &mut a, &mut b, false);
+                self.handle_outside_cycle(f);
             }
         }
     }
@@ -697,7 +696,6 @@ impl CanHal {
         }
         let consumer = ((self.s.master_node as u32) << 16) | self.s.consumer_timeout_ms as u32;
         self.write_sdo(0x1016, 1, consumer, 4)?;
-        self.pending_fault = None;
         let until = Instant::now() + self.s.enable_timeout;
         let mut resets = 0;
         loop {
@@ -783,7 +781,7 @@ impl Hal for CanHal {
         if !ok && self.missing_run > self.s.max_missing_tpdo {
             self.note_fault(MasterFault::TpdoTimeout { cycles: self.missing_run });
         }
-        if !self.have_measurement {
+        if self.last.order == 0 {
             return Err(Error(ErrorKind::Timeout));
         }
         *out = self.last;
@@ -826,7 +824,7 @@ impl Hal for CanHal {
         }
         if self.booted {
             // Quick stop now; the reads that follow finish the sequence.
-            let cw = if self.state == DriveState::OperationEnabled { 0x0002 } else { self.stop_controlword() };
+            let cw = self.stop_controlword();
             self.send_rpdo(cw, 0);
         }
         Ok(())

@@ -65,19 +65,25 @@ fn ns(t: SystemTime) -> u64 {
     t.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
-/// One frame in candump's log format: `(seconds.micros) iface ID#DATA`.
-pub fn candump_line(t: SystemTime, iface: &str, frame: &CanFrame) -> String {
+/// Writes one frame in candump's log format, `(seconds.micros) iface ID#DATA`, straight into `w`
+/// (no intermediate strings: the monitor shares the loop's priority).
+pub fn write_candump(w: &mut impl Write, t: SystemTime, iface: &str, frame: &CanFrame) -> io::Result<()> {
     let d = t.duration_since(UNIX_EPOCH).unwrap_or_default();
-    let data: String = frame.data().iter().map(|b| format!("{b:02X}")).collect();
-    let id = if frame.is_error_frame() {
-        format!("{:08X}", frame.raw_id() | 0x2000_0000)
+    write!(w, "({}.{:06}) {iface} ", d.as_secs(), d.subsec_micros())?;
+    if frame.is_error_frame() {
+        write!(w, "{:08X}#", frame.raw_id() | 0x2000_0000)?;
     } else if frame.is_extended() {
-        format!("{:08X}", frame.raw_id())
+        write!(w, "{:08X}#", frame.raw_id())?;
     } else {
-        format!("{:03X}", frame.raw_id())
-    };
-    let rtr = if frame.is_remote_frame() { "R" } else { "" };
-    format!("({}.{:06}) {iface} {id}#{rtr}{data}", d.as_secs(), d.subsec_micros())
+        write!(w, "{:03X}#", frame.raw_id())?;
+    }
+    if frame.is_remote_frame() {
+        w.write_all(b"R")?;
+    }
+    for b in frame.data() {
+        write!(w, "{b:02X}")?;
+    }
+    w.write_all(b"\n")
 }
 
 impl Monitor {
@@ -157,7 +163,7 @@ fn watch(
         };
         r.frames += 1;
         if let Some(w) = trace.as_mut() {
-            writeln!(w, "{}", candump_line(t, &s.iface, &frame))?;
+            write_candump(w, t, &s.iface, &frame)?;
         }
         let ts = ns(t);
         if frame.is_error_frame() {

@@ -396,7 +396,13 @@ impl VirtualDrive {
     }
 
     fn on_rpdo(&mut self, d: &[u8]) {
-        let entries: Vec<(u16, u8, u8)> = self.mapping(0x1600).collect();
+        let mut entries = [(0u16, 0u8, 0u8); 4];
+        let mut count = 0;
+        for (slot, e) in entries.iter_mut().zip(self.mapping(0x1600)) {
+            *slot = e;
+            count += 1;
+        }
+        let entries = &entries[..count];
         let bytes: usize = entries.iter().map(|e| e.2 as usize / 8).sum();
         if bytes != d.len() || bytes == 0 {
             self.report.rpdo_length_errors += 1;
@@ -406,7 +412,7 @@ impl VirtualDrive {
             return;
         }
         let mut at = 0;
-        for (index, sub, bits) in entries {
+        for &(index, sub, bits) in entries {
             let nb = bits as usize / 8;
             let mut v = [0u8; 4];
             v[..nb].copy_from_slice(&d[at..at + nb]);
@@ -514,10 +520,12 @@ impl VirtualDrive {
 
     fn on_sync(&mut self) {
         self.report.syncs += 1;
-        let due: Vec<Hook> =
-            self.scheduled.iter().filter(|(at, _)| *at == self.report.syncs).map(|&(_, h)| h).collect();
-        for h in due {
-            match h {
+        for i in 0..self.scheduled.len() {
+            let (at, hook) = self.scheduled[i];
+            if at != self.report.syncs {
+                continue;
+            }
+            match hook {
                 Hook::Fault(code) => self.fault(code),
                 Hook::Mute(n) => self.mute = n,
                 Hook::Garble(n) => self.garble = n,
