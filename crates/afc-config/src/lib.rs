@@ -1186,6 +1186,23 @@ fn can_settings(
     if !(1_000..=1_000_000).contains(&c.bitrate) {
         return Err(err("can.bitrate", format!("classic CAN runs at 1 kbit/s to 1 Mbit/s, got {} bit/s", c.bitrate)));
     }
+    if c.drive_min_latency_us > c.drive_latency_us {
+        return Err(err(
+            "can.drive_min_latency_us",
+            format!(
+                "the drive's shortest latency ({} us) cannot exceed the latency the budget allows for (can.drive_latency_us = {} us)",
+                c.drive_min_latency_us, c.drive_latency_us
+            ),
+        ));
+    }
+    if let Some(us) = c.timestamp_allowance_us
+        && us as f64 * 1e-6 >= sample_period
+    {
+        return Err(err(
+            "can.timestamp_allowance_us",
+            format!("{us} us is not shorter than the period ({} us)", sample_period * 1e6),
+        ));
+    }
     if !(c.max_bus_load > 0.0 && c.max_bus_load <= 1.0) {
         return Err(err("can.max_bus_load", format!("a share of the bus in (0, 1], got {}", c.max_bus_load)));
     }
@@ -1241,6 +1258,8 @@ fn can_settings(
         life_time_factor: c.life_time_factor,
         bitrate: c.bitrate,
         drive_latency: Duration::from_micros(c.drive_latency_us as u64),
+        drive_min_latency: Duration::from_micros(c.drive_min_latency_us as u64),
+        timestamp_allowance: c.timestamp_allowance_us.map(|us| Duration::from_micros(us as u64)),
         max_bus_load: c.max_bus_load,
         polarity,
         velocity_unit,

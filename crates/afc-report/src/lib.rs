@@ -104,6 +104,10 @@ pub struct CanReport {
     /// SYNC's echo is its send time. `None`: the flags could not be read.
     #[serde(default)]
     pub echo_on_tx_complete: Option<bool>,
+    /// Whether the interface reports hardware timestamps (then TPDOs are judged on the
+    /// controller's clock: `counters.judged_on_hardware_time`).
+    #[serde(default)]
+    pub hardware_timestamps: bool,
 }
 
 /// The HAL's record of a run: every miss, fault and late answer, the tracking figures of the

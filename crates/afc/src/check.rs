@@ -25,7 +25,24 @@ fn machine_warnings(cfg: &Config) -> Vec<String> {
         .into_iter()
         .filter_map(|(key, cpu)| cpu.filter(|&c| c >= n).map(|c| (key, c)))
         .map(|(key, c)| format!("{key} = {c}, but this machine has CPUs 0..={}: pinning will fail", n - 1))
+        .chain(adapter_mismatch(cfg))
         .collect()
+}
+
+/// A CAN interface of this machine set to another bit rate than the config's (the HAL refuses to
+/// start on it).
+fn adapter_mismatch(cfg: &Config) -> Option<String> {
+    if cfg.runtime.hal_backend != afc_config::Backend::Can {
+        return None;
+    }
+    let c = &cfg.runtime.can;
+    match hal_can::bus::adapter_bitrate(&c.iface) {
+        hal_can::bus::AdapterBitrate::Set(b) if b != c.bitrate => Some(format!(
+            "can.bitrate = {} but {} on this machine runs at {b} bit/s: the HAL will refuse to start",
+            c.bitrate, c.iface
+        )),
+        _ => None,
+    }
 }
 
 fn matrix(out: &mut String, name: &str, m: &DMatrix<f64>) {
@@ -146,6 +163,17 @@ fn bus(s: &mut String, cfg: &Config) {
         r.closes,
         frac(r.close)
     );
+    let adapter = if !std::path::Path::new("/sys/class/net").join(&c.iface).exists() {
+        "not on this machine".to_string()
+    } else {
+        match hal_can::bus::adapter_bitrate(&c.iface) {
+            hal_can::bus::AdapterBitrate::Set(r) if r == b.bitrate => format!("{r} bit/s, as configured"),
+            hal_can::bus::AdapterBitrate::Set(r) => format!("{r} bit/s, NOT can.bitrate"),
+            hal_can::bus::AdapterBitrate::None => "no bit timing (virtual)".into(),
+            hal_can::bus::AdapterBitrate::Unknown(why) => format!("bit rate unknown ({why})"),
+        }
+    };
+    let _ = writeln!(s, "    interface {}: {adapter}", c.iface);
     let verdict = if b.load <= c.max_bus_load { "within" } else { "above" };
     let _ = writeln!(
         s,

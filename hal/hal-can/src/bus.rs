@@ -10,6 +10,7 @@ use std::os::fd::AsRawFd;
 use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, SocketOptions, StandardId};
 
 use crate::frames::{check_node, cob};
+use crate::master::attribute::Stamp;
 
 /// A received frame: its 11-bit identifier and data, or an error frame's class bits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,6 +46,52 @@ pub fn echo_on_tx_complete(iface: &str) -> Option<bool> {
     Some(flags & IFF_ECHO != 0)
 }
 
+/// Whether `iface` is a virtual interface (vcan, vxcan): the kernel delivers its frames in the
+/// sending call, so its timestamps are exact, and it has no bit rate.
+pub fn is_virtual(iface: &str) -> bool {
+    std::path::Path::new("/sys/devices/virtual/net").join(iface).exists()
+}
+
+/// What the adapter's bit timing says of `iface`: its bit rate, or why it is not known.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum AdapterBitrate {
+    /// A real controller's configured bit rate (`ip link set IFACE type can bitrate N`).
+    Set(u32),
+    /// A virtual interface, or a controller whose bit timing is not configured.
+    None,
+    /// `ip` could not tell (not installed, or the interface is unknown to it).
+    Unknown(String),
+}
+
+/// Reads `iface`'s bit rate as iproute2 reports it (`ip -json -details link show`, the
+/// netlink IFLA_CAN_BITTIMING attribute).
+pub fn adapter_bitrate(iface: &str) -> AdapterBitrate {
+    if is_virtual(iface) {
+        return AdapterBitrate::None;
+    }
+    let out = match std::process::Command::new("ip").args(["-json", "-details", "link", "show", "dev", iface]).output()
+    {
+        Ok(o) if o.status.success() => o.stdout,
+        Ok(o) => return AdapterBitrate::Unknown(String::from_utf8_lossy(&o.stderr).trim().to_string()),
+        Err(e) => return AdapterBitrate::Unknown(format!("ip: {e}")),
+    };
+    parse_ip_details(&out)
+}
+
+/// The bit rate in `ip -json -details link show`'s output.
+pub fn parse_ip_details(json: &[u8]) -> AdapterBitrate {
+    let v: serde_json::Value = match serde_json::from_slice(json) {
+        Ok(v) => v,
+        Err(e) => return AdapterBitrate::Unknown(format!("ip's output: {e}")),
+    };
+    let info = &v[0]["linkinfo"];
+    match info["info_data"]["bittiming"]["bitrate"].as_u64() {
+        Some(b) if b > 0 => AdapterBitrate::Set(b as u32),
+        _ if info["info_kind"].is_string() => AdapterBitrate::None,
+        _ => AdapterBitrate::Unknown("ip reports no CAN link details".into()),
+    }
+}
+
 /// The identifiers the master listens to for `node`.
 pub fn master_filter_ids(node: u8) -> [u32; 5] {
     let n = node as u32;
@@ -75,27 +122,44 @@ impl Bus {
         sock.set_filters(&filters)?;
         sock.set_error_filter_accept_all()?;
         sock.set_nonblocking(true)?;
-        sock.set_recv_timestamp(true)?;
+        // Software receive times always; the controller's own where it stamps frames (most
+        // PCIe and USB adapters do, on received frames and on echoes alike).
+        use socketcan::timestamp::*;
+        sock.set_timestamping(
+            SOF_TIMESTAMPING_RX_SOFTWARE
+                | SOF_TIMESTAMPING_SOFTWARE
+                | SOF_TIMESTAMPING_RX_HARDWARE
+                | SOF_TIMESTAMPING_RAW_HARDWARE
+                | SOF_TIMESTAMPING_OPT_CMSG,
+        )?;
         Ok(Bus::unfiltered_gone(sock))
     }
 
-    /// Reads a frame if one is queued, with the kernel's receive timestamp (ns, CLOCK_REALTIME;
-    /// 0 when the kernel gave none). For an own frame's echo it is when the echo came back: on a
-    /// controller whose driver echoes at transmission complete (IFF_ECHO) the end of the frame on
-    /// the wire, otherwise when it was queued.
-    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, u64)>> {
-        // recvmsg with the SO_TIMESTAMPNS control message (stack buffers only).
+    /// Reads a frame if one is queued, with the kernel's receive timestamps: software
+    /// (CLOCK_REALTIME) and, where the controller gives one, hardware (its own clock). For an own
+    /// frame's echo the time is when the echo came back: on a controller whose driver echoes at
+    /// transmission complete (IFF_ECHO) the end of the frame on the wire, otherwise when it was
+    /// queued. See [`crate::master::attribute`] for what each clock can tell.
+    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, Stamp)>> {
+        // recvmsg with the SO_TIMESTAMPING control message (stack buffers only).
         match self.sock.read_frame_with_timestamps() {
             Ok((f, ts)) => {
-                let ns = ts
-                    .socket
+                let sw = ts
+                    .sw
+                    .or(ts.socket)
                     .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
                     .map_or(0, |d| d.as_nanos() as u64);
-                Ok(Some((Self::convert(&f), ns)))
+                let hw = ts.hw.map_or(0, |d| d.as_nanos() as u64);
+                Ok(Some((Self::convert(&f), Stamp { sw, hw })))
             }
             Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => Ok(None),
             Err(e) => Err(e),
         }
+    }
+
+    /// Whether the interface reports hardware receive timestamps (ethtool's timestamping info).
+    pub fn has_hw_timestamps(&self) -> bool {
+        self.sock.has_hw_timestamps()
     }
 
     /// The socket, after dropping what it queued between its bind and its filters: the kernel
@@ -215,5 +279,27 @@ impl Bus {
         let frame = socketcan::CanErrorFrame::new_error(class & 0x1FFF_FFFF, data)
             .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, format!("{e:?}")))?;
         self.sock.write_frame(&frame)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bit_rate_is_read_from_ip_s_details() {
+        let can0 = br#"[{"ifindex":3,"ifname":"can0","flags":["NOARP","UP","LOWER_UP","ECHO"],"mtu":16,
+            "link_type":"can","linkinfo":{"info_kind":"can","info_data":{"ctrlmode":[],"state":"ERROR-ACTIVE",
+            "restart_ms":100,"bittiming":{"bitrate":500000,"sample_point":"0.875","tq":125,"prop_seg":6,
+            "phase_seg1":7,"phase_seg2":2,"sjw":1,"brp":2},"clock":16000000}}}]"#;
+        assert_eq!(parse_ip_details(can0), AdapterBitrate::Set(500_000));
+        let vcan = br#"[{"ifindex":4,"ifname":"vcan0","flags":["NOARP","UP","LOWER_UP"],"link_type":"can",
+            "linkinfo":{"info_kind":"vcan"}}]"#;
+        assert_eq!(parse_ip_details(vcan), AdapterBitrate::None);
+        // A controller whose bit timing was never set reports none.
+        let unset = br#"[{"ifname":"can1","linkinfo":{"info_kind":"can","info_data":{"state":"STOPPED"}}}]"#;
+        assert_eq!(parse_ip_details(unset), AdapterBitrate::None);
+        assert!(matches!(parse_ip_details(b"[{\"ifname\":\"eth0\"}]"), AdapterBitrate::Unknown(_)));
+        assert!(matches!(parse_ip_details(b"Device \"can9\" does not exist."), AdapterBitrate::Unknown(_)));
     }
 }

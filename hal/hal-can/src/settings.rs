@@ -390,6 +390,13 @@ pub struct CanSettings {
     pub bitrate: u32,
     /// The drive's latency from SYNC to its first TPDO the budget allows for.
     pub drive_latency: Duration,
+    /// The drive's shortest latency from SYNC's end to its first TPDO: a TPDO sooner than this
+    /// (plus its frame time) after SYNC answers an earlier one.
+    pub drive_min_latency: Duration,
+    /// How far a software-timestamped answer may seem early before it is judged late; `None`:
+    /// by the interface (exact on a virtual one, the batching default on hardware, see
+    /// [`crate::master::attribute`]).
+    pub timestamp_allowance: Option<Duration>,
     /// The share of the bus the loop's frames may take.
     pub max_bus_load: f64,
     /// 0x607E to set (or, read-only, to find): bit 7 position, bit 6 velocity inverted.
@@ -466,6 +473,8 @@ impl CanSettings {
             life_time_factor: 4,
             bitrate: 1_000_000,
             drive_latency: Duration::from_micros(150),
+            drive_min_latency: Duration::ZERO,
+            timestamp_allowance: None,
             max_bus_load: 0.7,
             polarity: None,
             velocity_unit: None,

@@ -122,6 +122,7 @@ impl LoopBackend for CanHal {
             boot_warnings: self.boot_warnings().to_vec(),
             monitor: monitor.map(|m| m.report.clone()),
             echo_on_tx_complete: self.echo_on_tx_complete(),
+            hardware_timestamps: self.hardware_timestamps(),
         })
     }
     fn warnings(&self) -> Vec<String> {

@@ -575,7 +575,7 @@ fn print_human(s: &RunSummary) {
     if let Some(can) = &s.can {
         let c = &can.counters;
         println!(
-            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
+            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), unsure {}, TPDO1 after SYNC {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
             can.node_id,
             can.iface,
             can.drive_state,
@@ -587,6 +587,16 @@ fn print_human(s: &RunSummary) {
                 Some(true) => "",
                 Some(false) => "; no IFF_ECHO: SYNC timed at queueing",
                 None => "; IFF_ECHO unknown",
+            },
+            c.unsure_tpdos,
+            match (c.tpdo1_after_sync_min_ns, c.tpdo1_after_sync_max_ns) {
+                (Some(lo), Some(hi)) => format!(
+                    "{:.0}..{:.0} us ({} clock)",
+                    lo as f64 / 1e3,
+                    hi as f64 / 1e3,
+                    if c.judged_on_hardware_time > 0 { "hardware" } else { "software" }
+                ),
+                _ => "not measured (no TPDO1 judged by its timestamps)".into(),
             },
             c.rejected_length,
             c.rejected_duplicate,

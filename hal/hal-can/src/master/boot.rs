@@ -47,7 +47,7 @@ impl CanHal {
                     _ => self.counters.unexpected_sdo += 1,
                 }
             } else {
-                self.handle_outside_cycle(f, 0);
+                self.handle_outside_cycle(f, Default::default());
             }
         }
     }
@@ -118,7 +118,7 @@ impl CanHal {
                             return Ok(true);
                         }
                     }
-                    Some(f) => self.handle_outside_cycle(f, 0),
+                    Some(f) => self.handle_outside_cycle(f, Default::default()),
                     None => {}
                 }
             }
@@ -475,7 +475,7 @@ impl CanHal {
     /// NMT reset, then the plan (device checks, SDO configuration), NMT start.
     pub fn boot(&mut self) -> Result<(), BootError> {
         let node = self.s.can.node;
-        self.warnings.clone_from(&self.plan.warnings);
+        self.warnings = self.plan.warnings.iter().chain(&self.bus_warnings).cloned().collect();
         self.supervision = self.plan.supervision;
         self.deadline_written = false;
         self.drive_heartbeat = false;

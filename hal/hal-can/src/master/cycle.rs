@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use afc_hal::{MAX_STATE, Measurement};
 
+use super::attribute::{Clock, Stamp, Verdict};
 use super::{CanHal, MasterFault, take};
 use crate::bus::Received;
 use crate::{DriveState, Emcy, NmtState, Tpdo1, Tpdo2, cob, decode_heartbeat};
@@ -17,12 +18,14 @@ const INTERNAL_LIMIT: u16 = 1 << 11;
 const FOLLOWING: u16 = 1 << 12;
 
 impl CanHal {
-    /// Handles one received frame (received at `ts`, the kernel's time in ns, 0: unknown);
-    /// TPDOs of this cycle go into `t1`/`t2`.
+    /// Handles one received frame (received at `ts`, the kernel's times); TPDOs of this cycle go
+    /// into `t1`/`t2`. In a cycle's wait, a TPDO that comes before the SYNC's echo waits for it
+    /// (adapters that batch hand answers over before the echo): it is judged once the echo is
+    /// back, or by the send time when the wait ends without it.
     pub(super) fn handle(
         &mut self,
         f: Received,
-        ts: u64,
+        ts: Stamp,
         t1: &mut Option<Tpdo1>,
         t2: &mut Option<Tpdo2>,
         in_cycle: bool,
@@ -44,13 +47,21 @@ impl CanHal {
                 // Our SYNC's echo: the time this cycle's answers are measured from. (Without the
                 // socket's MSG_CONFIRM flag an echo cannot be told from another producer's SYNC;
                 // one echo that comes back only after its cycle is ignored.)
-                if in_cycle && self.sync_echo.is_none() {
-                    self.sync_echo = Some(ts);
+                if in_cycle && self.sync.echo.is_none() {
+                    self.sync.echo = Some(ts);
+                    self.judge_waiting(t1, t2);
                 }
             }
             Received::Data { id, len, data } => {
                 let d = &data[..len];
                 if id == cob::TPDO1 + n || id == cob::TPDO2 + n {
+                    if in_cycle
+                        && self.holding
+                        && let Some(slot) = self.waiting.iter_mut().find(|w| w.is_none())
+                    {
+                        *slot = Some((f, ts));
+                        return;
+                    }
                     let first = id == cob::TPDO1 + n;
                     if self.answers_an_earlier_sync(first, len, ts, in_cycle) {
                         self.counters.late_tpdos += 1;
@@ -116,26 +127,52 @@ impl CanHal {
         }
     }
 
+    /// The TPDOs that came before the SYNC's echo, judged now that it is back (or that the wait
+    /// ended without it), in the order they came.
+    fn judge_waiting(&mut self, t1: &mut Option<Tpdo1>, t2: &mut Option<Tpdo2>) {
+        self.holding = false;
+        for (f, ts) in std::mem::take(&mut self.waiting).into_iter().flatten() {
+            self.handle(f, ts, t1, t2, true);
+        }
+    }
+
     /// Whether TPDO1 (`first`) or TPDO2 of `len` bytes, received at `ts`, answers an earlier SYNC
     /// than this cycle's. Outside a cycle's wait: when the cycle ended without it (one the cycle
-    /// had is a duplicate). Inside: when it came before the SYNC's echo, or sooner after it than
-    /// the frame's own shortest wire time, so it was on the wire before the drive could have
-    /// answered this SYNC. Unknown timestamps (0) decide nothing.
-    fn answers_an_earlier_sync(&mut self, first: bool, len: usize, ts: u64, in_cycle: bool) -> bool {
+    /// had is a duplicate). Inside: by the kernel's timestamps against the SYNC
+    /// ([`super::attribute::Rule`]): received sooner after it than the drive could have answered.
+    fn answers_an_earlier_sync(&mut self, first: bool, len: usize, ts: Stamp, in_cycle: bool) -> bool {
         if !in_cycle {
             let got = if first { &mut self.cycle_got.0 } else { &mut self.cycle_got.1 };
             // A second one after the cycle is a duplicate of the late one.
             return !std::mem::replace(got, true);
         }
+        if self.silenced {
+            return false;
+        }
         let shortest = crate::timing::wire(crate::timing::frame_bits_min(len as u32), self.s.can.bitrate);
-        match self.sync_echo {
-            None => !self.silenced,
-            Some(echo) => ts != 0 && echo != 0 && ts < echo + shortest.as_nanos() as u64,
+        let (verdict, after) = self.rule.judge(&self.sync, ts, shortest.as_nanos() as u64);
+        let c = &mut self.counters;
+        if let Some((clock, after)) = after {
+            if clock == Clock::Hardware {
+                c.judged_on_hardware_time += 1;
+            }
+            if verdict != Verdict::Late && first {
+                c.tpdo1_after_sync_min_ns = Some(c.tpdo1_after_sync_min_ns.map_or(after, |m| m.min(after)));
+                c.tpdo1_after_sync_max_ns = Some(c.tpdo1_after_sync_max_ns.map_or(after, |m| m.max(after)));
+            }
+        }
+        match verdict {
+            Verdict::Late => true,
+            Verdict::Unsure => {
+                c.unsure_tpdos += 1;
+                false
+            }
+            Verdict::Fresh => false,
         }
     }
 
     /// A frame received outside a cycle's wait: a TPDO there is a duplicate or late.
-    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: u64) {
+    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: Stamp) {
         let (mut t1, mut t2) = (None, None);
         self.handle(f, ts, &mut t1, &mut t2, false);
     }
@@ -151,8 +188,12 @@ impl CanHal {
     pub(super) fn sync_cycle(&mut self) -> bool {
         self.drain();
         self.beat();
-        self.sync_echo = None;
+        self.sync = Default::default();
+        self.waiting = Default::default();
+        self.holding = false;
         if !self.silenced {
+            self.holding = true;
+            self.sync.sent_sw = realtime_ns();
             self.send(self.s.can.sync_id, &[]);
             self.counters.syncs_sent += 1;
         }
@@ -171,6 +212,10 @@ impl CanHal {
                 break;
             }
             let _ = self.bus.wait_readable(left.as_nanos() as u64);
+        }
+        if self.holding {
+            // The echo never came in the window: what waited for it is judged by the send time.
+            self.judge_waiting(&mut t1, &mut t2);
         }
         // The drive's heartbeat (three periods) or guard answers (its life time): silence beyond
         // is a lost drive.
@@ -246,4 +291,9 @@ impl CanHal {
             self.not_following_run = 0;
         }
     }
+}
+
+/// CLOCK_REALTIME in ns, the software timestamps' clock (a vDSO read: no system call).
+fn realtime_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }

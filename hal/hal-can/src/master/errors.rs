@@ -83,6 +83,12 @@ pub enum BootError {
         bitrate: u32,
         state: DriveState,
     },
+    /// The adapter runs the bus at another bit rate than `can.bitrate`: every wire time, the
+    /// budget and the late-TPDO check would be wrong.
+    Bitrate {
+        iface_bitrate: u32,
+        configured: u32,
+    },
     /// The drive's units (0x608F, 0x6091, 0x6092, 0x60A8, 0x60A9) do not fit the config, or
     /// cannot be converted.
     Units(crate::settings::UnitsError),
@@ -154,6 +160,10 @@ impl std::fmt::Display for BootError {
             BootError::LateTpdos { late, bitrate, state } => write!(
                 f,
                 "the drive did not come up (left in {state:?}): {late} of its TPDOs came after their cycle's window at {bitrate} bit/s and were dropped, never used; the bus cannot carry this loop (`afc check` prints its budget)"
+            ),
+            BootError::Bitrate { iface_bitrate, configured } => write!(
+                f,
+                "the adapter runs the bus at {iface_bitrate} bit/s (ip -details link show) but can.bitrate is {configured}: set can.bitrate to the bus's rate (and the drive's), or the adapter's with `ip link set IFACE type can bitrate {configured}`"
             ),
             BootError::Units(e) => write!(f, "the drive's units do not fit the config: {e}"),
             BootError::NoUnitObject { index } => write!(

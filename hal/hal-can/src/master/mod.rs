@@ -35,6 +35,7 @@
 //! own supervision, left armed, acts. `Drop` disarms the drive's consumer only once the drive is
 //! confirmed switch-on disabled.
 
+pub mod attribute;
 mod boot;
 mod cycle;
 pub mod errors;
@@ -119,11 +120,26 @@ pub struct Counters {
     /// A second TPDO within a cycle, or one after a cycle that had it (rejected).
     pub rejected_duplicate: u64,
     /// TPDOs that answer an earlier SYNC than the cycle's (dropped, never used): after the
-    /// cycle's TPDO window, or inside it but before the cycle's SYNC could have been answered
-    /// (received before the SYNC's echo plus the frame's own shortest wire time, by the kernel's
-    /// timestamps).
+    /// cycle's TPDO window, or inside it but before the cycle's SYNC could have been answered, by
+    /// the kernel's timestamps ([`attribute::Rule`]).
     #[serde(default)]
     pub late_tpdos: u64,
+    /// TPDOs kept although their timestamps could not tell them from an earlier SYNC's: within
+    /// the allowance of the earliest a real answer can come (an adapter that batches, or a
+    /// drive faster than `can.drive_min_latency_us`).
+    #[serde(default)]
+    pub unsure_tpdos: u64,
+    /// TPDOs judged on the controller's hardware clock (the rest on the kernel's software one).
+    #[serde(default)]
+    pub judged_on_hardware_time: u64,
+    /// The shortest and longest time from the SYNC's end (its echo, or its send time plus its
+    /// frame time) to a kept TPDO1's receipt, ns, on the clock it was judged on: what the
+    /// timestamps resolve, to set `can.drive_min_latency_us` and `can.timestamp_allowance_us`
+    /// by. `None`: no TPDO1 was judged.
+    #[serde(default)]
+    pub tpdo1_after_sync_min_ns: Option<i64>,
+    #[serde(default)]
+    pub tpdo1_after_sync_max_ns: Option<i64>,
 
     /// SDO answers nobody asked for.
     pub unexpected_sdo: u64,
@@ -197,14 +213,24 @@ pub struct CanHal {
     next_guard: Instant,
     /// The toggle bit of the last guard answer.
     last_toggle: Option<u8>,
-    /// The kernel's receive time (ns) of this cycle's SYNC echo, once it is back.
-    sync_echo: Option<u64>,
+    /// This cycle's SYNC: when it was sent, and its echo once it is back.
+    sync: attribute::SyncMark,
+    /// Whether TPDOs of this cycle wait for the SYNC's echo before they are judged.
+    holding: bool,
+    /// The TPDOs that came before the echo (a batching adapter's order), with their times.
+    waiting: [Option<(crate::bus::Received, attribute::Stamp)>; 4],
+    /// How a TPDO is told from one that answers an earlier SYNC.
+    rule: attribute::Rule,
+    /// Whether the interface reports hardware timestamps.
+    hw_stamps: bool,
     /// Whether the last cycle took TPDO1 and TPDO2: one that comes after the cycle is then a
     /// duplicate, otherwise a late answer.
     cycle_got: (bool, bool),
     /// Whether the interface's driver echoes at transmission complete (IFF_ECHO).
     echo_on_tx_complete: Option<bool>,
     warnings: Vec<String>,
+    /// What opening the bus found (its bit rate unread, no hardware timestamps).
+    bus_warnings: Vec<String>,
     /// The units the drive reports in, as the boot read them (the config's until then).
     units: Units,
     /// What the drive said about its units at boot.
@@ -247,6 +273,34 @@ impl CanHal {
         // TPDO that answers the previous SYNC within one frame's time of the echo is then taken
         // as this cycle's (the report says which the bus was).
         let echo_on_tx_complete = crate::bus::echo_on_tx_complete(&s.can.iface);
+        let mut bus_warnings = Vec::new();
+        match crate::bus::adapter_bitrate(&s.can.iface) {
+            crate::bus::AdapterBitrate::Set(b) if b != s.can.bitrate => {
+                return Err(BootError::Bitrate { iface_bitrate: b, configured: s.can.bitrate });
+            }
+            crate::bus::AdapterBitrate::Unknown(why) => bus_warnings.push(format!(
+                "the adapter's bit rate could not be read ({why}): can.bitrate = {} is taken as the bus's",
+                s.can.bitrate
+            )),
+            _ => {}
+        }
+        let virtual_iface = crate::bus::is_virtual(&s.can.iface);
+        let hw_stamps = bus.has_hw_timestamps();
+        // A virtual interface's timestamps are exact; a hardware adapter's software ones may be
+        // batched (see `attribute`): the batching default unless the config says otherwise.
+        let allowance = s.can.timestamp_allowance.or(virtual_iface.then_some(Duration::from_micros(50)));
+        if !virtual_iface && !hw_stamps && allowance.is_none() {
+            bus_warnings.push(
+                "the adapter gives no hardware timestamps: a TPDO of an earlier SYNC is told apart only when it came before this SYNC's echo (can.timestamp_allowance_us makes the check strict where the adapter does not batch)".into(),
+            );
+        }
+        let sync_wire = crate::timing::wire(crate::timing::frame_bits_min(0), s.can.bitrate);
+        let rule = attribute::Rule::new(
+            s.can.drive_min_latency.as_nanos() as u64,
+            sync_wire.as_nanos() as u64,
+            echo_on_tx_complete.unwrap_or(false),
+            allowance.map(|a| a.as_nanos() as u64),
+        );
         Ok(CanHal {
             bus,
             life: Lifecycle::Inactive,
@@ -275,10 +329,15 @@ impl CanHal {
             guarding: false,
             next_guard: Instant::now(),
             last_toggle: None,
-            sync_echo: None,
+            sync: Default::default(),
+            holding: false,
+            waiting: Default::default(),
+            rule,
+            hw_stamps,
             cycle_got: (true, true),
             echo_on_tx_complete,
-            warnings: Vec::new(),
+            warnings: bus_warnings.clone(),
+            bus_warnings,
             units: s.can.units,
             factors: DriveFactors::default(),
             s,
@@ -292,6 +351,10 @@ impl CanHal {
     /// which decides how precisely late TPDOs are told apart (see [`Counters::late_tpdos`]).
     pub fn echo_on_tx_complete(&self) -> Option<bool> {
         self.echo_on_tx_complete
+    }
+    /// Whether the interface reports hardware timestamps.
+    pub fn hardware_timestamps(&self) -> bool {
+        self.hw_stamps
     }
     /// The first reason the master stopped trusting the drive, if any.
     pub fn last_fault(&self) -> Option<MasterFault> {
@@ -417,7 +480,7 @@ impl CanHal {
                     }
                     continue;
                 }
-                self.handle_outside_cycle(f, 0);
+                self.handle_outside_cycle(f, Default::default());
             }
             let left = self.s.lockstep_wait.saturating_sub(start.elapsed());
             if left.is_zero() {

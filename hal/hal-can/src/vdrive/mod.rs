@@ -183,8 +183,8 @@ pub struct DriveReport {
     /// Synchronous RPDOs received after the synchronous window 0x1007 (discarded).
     #[serde(default)]
     pub rpdos_outside_window: u64,
-    /// Answers to SYNC dropped from the modelled transmit queue: the bus could not carry them
-    /// (more frames a cycle than its bit rate allows).
+    /// Answers to SYNC whose data a newer answer overwrote while they still waited for the
+    /// modelled bus (a PDO's transmit buffer holds one frame): the bus could not carry them.
     #[serde(default)]
     pub answers_dropped: u64,
     pub sdo_requests: u64,

@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use crate::timing::{frame_bits, wire};
 
-/// Answers waiting for their modelled completion: a cycle's TPDOs, with room for a few late
-/// cycles before the oldest is dropped (a drive's transmit queue that overflows).
+/// Answers waiting for their modelled completion: one per identifier (a drive's transmit object
+/// per PDO), with room for more identifiers than a drive has PDOs.
 const QUEUE: usize = 16;
 
 #[derive(Debug, Clone, Copy)]
@@ -48,7 +48,8 @@ pub struct Wire {
     busy_until: Instant,
     /// In the order they were queued (which is the order they take the bus).
     queue: [Option<Queued>; QUEUE],
-    /// Answers dropped because the queue was full.
+    /// Answers whose data a newer one overwrote before they took the bus (the transmit object
+    /// still held the last; a real drive's PDO buffer does the same, and flags a transmit overflow).
     pub overruns: u64,
     queued: u64,
 }
@@ -136,6 +137,16 @@ impl Wire {
         self.queued += 1;
         let seq = self.queued;
         let q = Queued { ready, time: self.time(id, data), start: ready, started: false, seq, id, data: d, len };
+        // The same PDO still waiting for the bus: its buffer takes the newer data, and it keeps its
+        // place (it was ready first). Once on the wire, a frame is not touched.
+        if let Some(p) = self.queue.iter_mut().flatten().find(|p| p.id == id && !p.started) {
+            self.overruns += 1;
+            p.data = d;
+            p.len = len;
+            p.time = q.time;
+            self.reschedule();
+            return;
+        }
         match self.queue.iter_mut().find(|s| s.is_none()) {
             Some(slot) => *slot = Some(q),
             None => {
@@ -231,15 +242,28 @@ mod tests {
     }
 
     #[test]
-    fn a_full_queue_drops_the_oldest_and_counts_it() {
-        let mut w = Wire::new(1_000_000, Duration::ZERO);
+    fn a_pdo_still_waiting_for_the_bus_takes_the_newer_data() {
+        // 10 kbit/s and 50 ms latency: three SYNCs' TPDO1 answers pile up before the first goes.
+        let mut w = Wire::new(10_000, Duration::from_millis(50));
         let t0 = Instant::now();
-        for i in 0..QUEUE as u32 + 2 {
-            w.answer(t0, 0x181, &i.to_le_bytes());
+        for i in 0..3u32 {
+            w.answer(t0 + Duration::from_millis(i as u64), 0x181, &i.to_le_bytes());
         }
-        assert_eq!(w.overruns, 2);
+        w.answer(t0, 0x281, &[9; 5]);
+        assert_eq!(w.overruns, 2, "two overwritten");
         let far = t0 + Duration::from_secs(1);
         let first = w.pop_due(far).unwrap();
-        assert_eq!(u32::from_le_bytes(first.1[..4].try_into().unwrap()), 2, "the two oldest went");
+        assert_eq!((first.0, u32::from_le_bytes(first.1[..4].try_into().unwrap())), (0x181, 2), "the newest data");
+        assert_eq!(w.pop_due(far).map(|f| f.0), Some(0x281));
+        assert_eq!(w.pop_due(far), None, "one frame per PDO");
+        // Once a frame has taken the bus, the next answer queues behind it.
+        let t1 = far + Duration::from_secs(1);
+        w.answer(t1, 0x181, &[1; 8]);
+        let on_wire = t1 + Duration::from_millis(51);
+        w.seen(on_wire, 0x080, &[]);
+        w.answer(on_wire, 0x181, &[2; 8]);
+        assert_eq!(w.overruns, 2, "the one on the wire is not overwritten");
+        assert_eq!(w.pop_due(t1 + Duration::from_secs(1)).map(|f| f.1[0]), Some(1));
+        assert_eq!(w.pop_due(t1 + Duration::from_secs(2)).map(|f| f.1[0]), Some(2));
     }
 }

@@ -1,0 +1,221 @@
+//! Which SYNC a TPDO answers, from the kernel's receive timestamps: pure arithmetic, no I/O.
+//!
+//! The hazard is cycle k's TPDO arriving after SYNC k+1 has gone out: taken as fresh, the cycle
+//! would run on a measurement one period old and reject the real answer as a duplicate. A TPDO
+//! that answers SYNC k+1 cannot be complete on the wire before SYNC k+1 is, plus the drive's
+//! shortest latency, plus its own shortest frame time; one received earlier answers an earlier
+//! SYNC.
+//!
+//! What "when" means depends on the adapter:
+//! - Hardware timestamps (the controller's own clock, on the SYNC's echo and on the TPDO alike)
+//!   are exact to about a microsecond, but a controller may stamp the start of a frame or its end:
+//!   the bound then leaves out the TPDO's own frame time, and a frame is late when it was stamped
+//!   before SYNC's end plus the drive's shortest latency.
+//! - Software timestamps are taken when the kernel receives a frame, always after its end, but
+//!   adapters that batch (USB adapters such as gs_usb, peak_usb and kvaser_usb; controllers read
+//!   through rx-offload or over SPI, such as mcp251xfd, m_can and flexcan) hand the SYNC's echo
+//!   and the answers to the kernel together, sometimes the answer first. Between two frames of
+//!   one batch the timestamps hold no wire time: the default there judges only what was received
+//!   before the SYNC's echo (with [`Rule::reorder`] to spare), and an answer within the frame's
+//!   wire time of the echo is [`Verdict::Unsure`]: kept and counted, so a bus that cannot be told
+//!   apart says so. On vcan, and on an adapter measured not to batch, `can.timestamp_allowance_us`
+//!   makes the rule strict.
+//! - A driver without IFF_ECHO (vcan unless loaded with `echo=1`, slcan) echoes a frame when it is
+//!   queued: SYNC is then on the wire at least its own frame time later.
+
+/// When a frame was received: the kernel's software time (CLOCK_REALTIME, ns) and the
+/// controller's hardware time (its own clock, ns). 0: not given.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Stamp {
+    pub sw: u64,
+    pub hw: u64,
+}
+
+/// What the master knows of this cycle's SYNC.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SyncMark {
+    /// The software clock just before SYNC was handed to the kernel (0: no SYNC this cycle).
+    pub sent_sw: u64,
+    /// Its echo, once it is back.
+    pub echo: Option<Stamp>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Could answer this cycle's SYNC.
+    Fresh,
+    /// Within the timestamps' uncertainty of this cycle's SYNC: kept, and counted.
+    Unsure,
+    /// Answers an earlier SYNC: dropped, never used.
+    Late,
+}
+
+/// Which clock a verdict was judged on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clock {
+    Hardware,
+    Software,
+}
+
+/// The bounds a TPDO is judged by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rule {
+    /// The drive's shortest time from SYNC's end on the wire to its first TPDO on the wire, ns
+    /// (`can.drive_min_latency_us`; 0 when unknown).
+    pub min_latency: u64,
+    /// SYNC's shortest frame time at the bus's bit rate, ns.
+    pub sync_wire: u64,
+    /// Whether the interface echoes at transmission complete (IFF_ECHO); `false` also when
+    /// unknown (the bound that holds for either).
+    pub echo_at_tx_complete: bool,
+    /// Software timestamps: how far an answer may seem early (`can.timestamp_allowance_us`), or
+    /// `None` for an adapter that may batch (the frame's whole bound plus [`Rule::reorder`]).
+    pub allowance_sw: Option<u64>,
+    /// Hardware timestamps: their resolution and the frames' spacing, ns.
+    pub allowance_hw: u64,
+    /// Software timestamps of one batch: how far an answer handed over with the echo may be
+    /// stamped before it, ns.
+    pub reorder: u64,
+}
+
+impl Rule {
+    /// The default allowances: 5 us for hardware timestamps, 50 us of reordering within a batch.
+    pub fn new(min_latency: u64, sync_wire: u64, echo_at_tx_complete: bool, allowance_sw: Option<u64>) -> Rule {
+        Rule { min_latency, sync_wire, echo_at_tx_complete, allowance_sw, allowance_hw: 5_000, reorder: 50_000 }
+    }
+
+    /// Judges a TPDO received at `at` whose shortest frame time is `frame_wire` (ns), against
+    /// the cycle's SYNC. Unknown timestamps decide nothing (`Fresh`). Returns the verdict, the
+    /// clock it was judged on, and the TPDO's time after the SYNC's end (ns, negative: before).
+    pub fn judge(&self, sync: &SyncMark, at: Stamp, frame_wire: u64) -> (Verdict, Option<(Clock, i64)>) {
+        let echo = sync.echo.unwrap_or_default();
+        let (clock, reference, t) = if echo.hw != 0 && at.hw != 0 {
+            (Clock::Hardware, echo.hw, at.hw)
+        } else if echo.sw != 0 && at.sw != 0 {
+            let queued = if self.echo_at_tx_complete { 0 } else { self.sync_wire };
+            (Clock::Software, echo.sw.max(sync.sent_sw) + queued, at.sw)
+        } else if sync.sent_sw != 0 && at.sw != 0 {
+            // No echo (yet): SYNC left no sooner than it was handed over plus its frame time.
+            (Clock::Software, sync.sent_sw + self.sync_wire, at.sw)
+        } else {
+            return (Verdict::Fresh, None);
+        };
+        let after = t as i64 - reference as i64;
+        let (earliest, allowance) = match clock {
+            Clock::Hardware => (reference + self.min_latency, self.allowance_hw),
+            Clock::Software => {
+                let earliest = reference + self.min_latency + frame_wire;
+                (earliest, self.allowance_sw.unwrap_or(self.min_latency + frame_wire + self.reorder))
+            }
+        };
+        let verdict = if t.saturating_add(allowance) < earliest {
+            Verdict::Late
+        } else if t < earliest {
+            Verdict::Unsure
+        } else {
+            Verdict::Fresh
+        };
+        (verdict, Some((clock, after)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const US: u64 = 1_000;
+    /// 1 Mbit/s: SYNC 44 bits at least, an 8-byte TPDO 111.
+    const SYNC: u64 = 44 * US;
+    const T1: u64 = 111 * US;
+    const ECHO: u64 = 1_000_000 * US;
+
+    fn sw(t: u64) -> Stamp {
+        Stamp { sw: t, hw: 0 }
+    }
+    fn mark(echo: Option<Stamp>) -> SyncMark {
+        SyncMark { sent_sw: ECHO - 30 * US, echo }
+    }
+    fn verdict(r: &Rule, m: &SyncMark, at: Stamp) -> Verdict {
+        r.judge(m, at, T1).0
+    }
+
+    #[test]
+    fn a_strict_rule_drops_what_came_sooner_than_the_wire_allows() {
+        // vcan: exact timestamps, the echo at queueing.
+        let r = Rule::new(0, SYNC, false, Some(20 * US));
+        let m = mark(Some(sw(ECHO)));
+        let earliest = ECHO + SYNC + T1;
+        assert_eq!(verdict(&r, &m, sw(earliest)), Verdict::Fresh);
+        assert_eq!(verdict(&r, &m, sw(earliest + 500 * US)), Verdict::Fresh);
+        assert_eq!(verdict(&r, &m, sw(earliest - 10 * US)), Verdict::Unsure, "within the allowance");
+        assert_eq!(verdict(&r, &m, sw(earliest - 21 * US)), Verdict::Late);
+        assert_eq!(verdict(&r, &m, sw(ECHO - 5 * US)), Verdict::Late, "before the echo");
+        // With IFF_ECHO the echo is SYNC's end: no frame time is added for it.
+        let r = Rule::new(0, SYNC, true, Some(20 * US));
+        assert_eq!(verdict(&r, &m, sw(ECHO + T1)), Verdict::Fresh);
+        assert_eq!(verdict(&r, &m, sw(ECHO + T1 - 21 * US)), Verdict::Late);
+    }
+
+    #[test]
+    fn the_drive_latency_moves_the_bound() {
+        let r = Rule::new(80 * US, SYNC, true, Some(20 * US));
+        let m = mark(Some(sw(ECHO)));
+        assert_eq!(verdict(&r, &m, sw(ECHO + T1 + 80 * US)), Verdict::Fresh);
+        assert_eq!(verdict(&r, &m, sw(ECHO + T1 + 30 * US)), Verdict::Late);
+    }
+
+    #[test]
+    fn a_batching_adapter_keeps_answers_handed_over_with_the_echo() {
+        // A USB adapter hands the echo and both answers over in one transfer: equal timestamps,
+        // or the answer a few microseconds first. Kept (unsure), never dropped.
+        let r = Rule::new(0, SYNC, true, None);
+        let m = mark(Some(sw(ECHO)));
+        assert_eq!(verdict(&r, &m, sw(ECHO)), Verdict::Unsure, "equal timestamps");
+        assert_eq!(verdict(&r, &m, sw(ECHO - 30 * US)), Verdict::Unsure, "the answer first in the batch");
+        assert_eq!(verdict(&r, &m, sw(ECHO + T1)), Verdict::Fresh);
+        // One received well before the echo was on the wire before SYNC.
+        assert_eq!(verdict(&r, &m, sw(ECHO - 60 * US)), Verdict::Late);
+    }
+
+    #[test]
+    fn hardware_timestamps_judge_on_the_controller_clock() {
+        let r = Rule::new(0, SYNC, false, None);
+        // The software times say nothing useful (batched: equal); the hardware times are exact.
+        let hw_echo = 5_000 * US;
+        let m = mark(Some(Stamp { sw: ECHO, hw: hw_echo }));
+        let (v, clock) = r.judge(&m, Stamp { sw: ECHO, hw: hw_echo + 40 * US }, T1);
+        assert_eq!((v, clock), (Verdict::Fresh, Some((Clock::Hardware, 40_000))));
+        // Started (stamped) before SYNC ended: it was waiting behind SYNC, so answers an earlier one.
+        let (v, clock) = r.judge(&m, Stamp { sw: ECHO, hw: hw_echo - 20 * US }, T1);
+        assert_eq!((v, clock), (Verdict::Late, Some((Clock::Hardware, -20_000))));
+        assert_eq!(r.judge(&m, Stamp { sw: ECHO, hw: hw_echo - 3 * US }, T1).0, Verdict::Unsure);
+        // A frame without a hardware time falls back to the software clock.
+        assert_eq!(r.judge(&m, sw(ECHO - 200 * US), T1).1.map(|c| c.0), Some(Clock::Software));
+    }
+
+    #[test]
+    fn without_an_echo_the_send_time_bounds_it() {
+        let r = Rule::new(0, SYNC, true, Some(20 * US));
+        let m = mark(None);
+        // SYNC handed over at sent_sw: it ended at least its frame time later.
+        let earliest = m.sent_sw + SYNC + T1;
+        assert_eq!(verdict(&r, &m, sw(earliest)), Verdict::Fresh);
+        assert_eq!(verdict(&r, &m, sw(m.sent_sw - US)), Verdict::Late);
+        // No SYNC sent (a stopped master) and no times: nothing is decided.
+        assert_eq!(r.judge(&SyncMark::default(), sw(ECHO), T1), (Verdict::Fresh, None));
+        assert_eq!(r.judge(&mark(Some(sw(ECHO))), Stamp::default(), T1), (Verdict::Fresh, None));
+    }
+
+    #[test]
+    fn the_default_is_never_stricter_than_a_configured_allowance_of_the_whole_bound() {
+        // Property over a grid: the batching default drops only what a strict rule drops too.
+        let strict = Rule::new(50 * US, SYNC, true, Some(10 * US));
+        let lenient = Rule::new(50 * US, SYNC, true, None);
+        let m = mark(Some(sw(ECHO)));
+        for d in (0..800).map(|i| ECHO - 300 * US + i * US) {
+            if verdict(&lenient, &m, sw(d)) == Verdict::Late {
+                assert_eq!(verdict(&strict, &m, sw(d)), Verdict::Late, "{d}");
+            }
+        }
+    }
+}
