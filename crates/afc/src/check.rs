@@ -36,13 +36,15 @@ fn adapter_mismatch(cfg: &Config) -> Option<String> {
         return None;
     }
     let c = &cfg.runtime.can;
-    match hal_can::bus::adapter_bitrate(&c.iface) {
-        hal_can::bus::AdapterBitrate::Set(b) if b != c.bitrate => Some(format!(
+    if !std::path::Path::new("/sys/class/net").join(&c.iface).exists() {
+        return None;
+    }
+    hal_can::bus::Link::read(&c.iface).bitrate_mismatch(c.bitrate).map(|b| {
+        format!(
             "can.bitrate = {} but {} on this machine runs at {b} bit/s: the HAL will refuse to start",
             c.bitrate, c.iface
-        )),
-        _ => None,
-    }
+        )
+    })
 }
 
 fn matrix(out: &mut String, name: &str, m: &DMatrix<f64>) {
@@ -166,11 +168,13 @@ fn bus(s: &mut String, cfg: &Config) {
     let adapter = if !std::path::Path::new("/sys/class/net").join(&c.iface).exists() {
         "not on this machine".to_string()
     } else {
-        match hal_can::bus::adapter_bitrate(&c.iface) {
-            hal_can::bus::AdapterBitrate::Set(r) if r == b.bitrate => format!("{r} bit/s, as configured"),
-            hal_can::bus::AdapterBitrate::Set(r) => format!("{r} bit/s, NOT can.bitrate"),
-            hal_can::bus::AdapterBitrate::None => "no bit timing (virtual)".into(),
-            hal_can::bus::AdapterBitrate::Unknown(why) => format!("bit rate unknown ({why})"),
+        let link = hal_can::bus::Link::read(&c.iface);
+        match (&link, link.bitrate_mismatch(b.bitrate)) {
+            (_, Some(r)) => format!("{r} bit/s, NOT can.bitrate"),
+            (hal_can::bus::Link::Controller { bitrate: Some(r) }, None) => format!("{r} bit/s, as configured"),
+            (hal_can::bus::Link::Controller { bitrate: None }, None) => "a controller with no bit rate set".into(),
+            (hal_can::bus::Link::Virtual, None) => "virtual (no bit timing; exact timestamps)".into(),
+            (hal_can::bus::Link::Unknown(why), None) => format!("unknown ({why})"),
         }
     };
     let _ = writeln!(s, "    interface {}: {adapter}", c.iface);

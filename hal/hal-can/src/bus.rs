@@ -46,49 +46,57 @@ pub fn echo_on_tx_complete(iface: &str) -> Option<bool> {
     Some(flags & IFF_ECHO != 0)
 }
 
-/// Whether `iface` is a virtual interface (vcan, vxcan): the kernel delivers its frames in the
-/// sending call, so its timestamps are exact, and it has no bit rate.
-pub fn is_virtual(iface: &str) -> bool {
-    std::path::Path::new("/sys/devices/virtual/net").join(iface).exists()
-}
-
-/// What the adapter's bit timing says of `iface`: its bit rate, or why it is not known.
+/// What iproute2 says of a CAN interface.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub enum AdapterBitrate {
-    /// A real controller's configured bit rate (`ip link set IFACE type can bitrate N`).
-    Set(u32),
-    /// A virtual interface, or a controller whose bit timing is not configured.
-    None,
-    /// `ip` could not tell (not installed, or the interface is unknown to it).
+pub enum Link {
+    /// A virtual interface (vcan, vxcan): the kernel delivers its frames in the sending call, so
+    /// its timestamps are exact, and it has no bit rate.
+    Virtual,
+    /// A controller, with its configured bit rate (`ip link set IFACE type can bitrate N`), if set.
+    Controller { bitrate: Option<u32> },
+    /// `ip` could not tell (not installed, the interface unknown to it, or not a CAN link).
     Unknown(String),
 }
 
-/// Reads `iface`'s bit rate as iproute2 reports it (`ip -json -details link show`, the
-/// netlink IFLA_CAN_BITTIMING attribute).
-pub fn adapter_bitrate(iface: &str) -> AdapterBitrate {
-    if is_virtual(iface) {
-        return AdapterBitrate::None;
+impl Link {
+    /// Reads `iface` as iproute2 reports it (`ip -json -details link show`: the link's kind and
+    /// the netlink IFLA_CAN_BITTIMING attribute).
+    pub fn read(iface: &str) -> Link {
+        match std::process::Command::new("ip").args(["-json", "-details", "link", "show", "dev", iface]).output() {
+            Ok(o) if o.status.success() => Link::parse(&o.stdout),
+            Ok(o) => Link::Unknown(String::from_utf8_lossy(&o.stderr).trim().to_string()),
+            Err(e) => Link::Unknown(format!("ip: {e}")),
+        }
     }
-    let out = match std::process::Command::new("ip").args(["-json", "-details", "link", "show", "dev", iface]).output()
-    {
-        Ok(o) if o.status.success() => o.stdout,
-        Ok(o) => return AdapterBitrate::Unknown(String::from_utf8_lossy(&o.stderr).trim().to_string()),
-        Err(e) => return AdapterBitrate::Unknown(format!("ip: {e}")),
-    };
-    parse_ip_details(&out)
-}
 
-/// The bit rate in `ip -json -details link show`'s output.
-pub fn parse_ip_details(json: &[u8]) -> AdapterBitrate {
-    let v: serde_json::Value = match serde_json::from_slice(json) {
-        Ok(v) => v,
-        Err(e) => return AdapterBitrate::Unknown(format!("ip's output: {e}")),
-    };
-    let info = &v[0]["linkinfo"];
-    match info["info_data"]["bittiming"]["bitrate"].as_u64() {
-        Some(b) if b > 0 => AdapterBitrate::Set(b as u32),
-        _ if info["info_kind"].is_string() => AdapterBitrate::None,
-        _ => AdapterBitrate::Unknown("ip reports no CAN link details".into()),
+    /// From `ip -json -details link show`'s output.
+    pub fn parse(json: &[u8]) -> Link {
+        let v: serde_json::Value = match serde_json::from_slice(json) {
+            Ok(v) => v,
+            Err(e) => return Link::Unknown(format!("ip's output: {e}")),
+        };
+        let info = &v[0]["linkinfo"];
+        match info["info_kind"].as_str() {
+            Some("vcan" | "vxcan") => Link::Virtual,
+            Some("can") => Link::Controller {
+                bitrate: info["info_data"]["bittiming"]["bitrate"].as_u64().filter(|&b| b > 0).map(|b| b as u32),
+            },
+            Some(k) => Link::Unknown(format!("a `{k}` link, not CAN")),
+            None => Link::Unknown("ip reports no link kind".into()),
+        }
+    }
+
+    /// Why a controller's bit rate is not the configured one: the kernel reports the rate its
+    /// prescaler achieves, so within 1 % is the same setting.
+    pub fn bitrate_mismatch(&self, configured: u32) -> Option<u32> {
+        match *self {
+            Link::Controller { bitrate: Some(b) }
+                if (b as f64 - configured as f64).abs() > 0.01 * configured as f64 =>
+            {
+                Some(b)
+            }
+            _ => None,
+        }
     }
 }
 
@@ -287,19 +295,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_bit_rate_is_read_from_ip_s_details() {
+    fn the_link_is_read_from_ip_s_details() {
         let can0 = br#"[{"ifindex":3,"ifname":"can0","flags":["NOARP","UP","LOWER_UP","ECHO"],"mtu":16,
             "link_type":"can","linkinfo":{"info_kind":"can","info_data":{"ctrlmode":[],"state":"ERROR-ACTIVE",
             "restart_ms":100,"bittiming":{"bitrate":500000,"sample_point":"0.875","tq":125,"prop_seg":6,
             "phase_seg1":7,"phase_seg2":2,"sjw":1,"brp":2},"clock":16000000}}}]"#;
-        assert_eq!(parse_ip_details(can0), AdapterBitrate::Set(500_000));
+        assert_eq!(Link::parse(can0), Link::Controller { bitrate: Some(500_000) });
+        assert_eq!(Link::parse(can0).bitrate_mismatch(500_000), None);
+        assert_eq!(Link::parse(can0).bitrate_mismatch(1_000_000), Some(500_000));
+        // The rate the prescaler achieves is the same setting.
+        assert_eq!(Link::Controller { bitrate: Some(497_000) }.bitrate_mismatch(500_000), None);
         let vcan = br#"[{"ifindex":4,"ifname":"vcan0","flags":["NOARP","UP","LOWER_UP"],"link_type":"can",
             "linkinfo":{"info_kind":"vcan"}}]"#;
-        assert_eq!(parse_ip_details(vcan), AdapterBitrate::None);
+        assert_eq!(Link::parse(vcan), Link::Virtual);
+        assert_eq!(Link::parse(vcan).bitrate_mismatch(1_000_000), None);
         // A controller whose bit timing was never set reports none.
         let unset = br#"[{"ifname":"can1","linkinfo":{"info_kind":"can","info_data":{"state":"STOPPED"}}}]"#;
-        assert_eq!(parse_ip_details(unset), AdapterBitrate::None);
-        assert!(matches!(parse_ip_details(b"[{\"ifname\":\"eth0\"}]"), AdapterBitrate::Unknown(_)));
-        assert!(matches!(parse_ip_details(b"Device \"can9\" does not exist."), AdapterBitrate::Unknown(_)));
+        assert_eq!(Link::parse(unset), Link::Controller { bitrate: None });
+        assert!(matches!(Link::parse(b"[{\"ifname\":\"eth0\"}]"), Link::Unknown(_)));
+        let veth = br#"[{"ifname":"veth0","linkinfo":{"info_kind":"veth"}}]"#;
+        assert!(matches!(Link::parse(veth), Link::Unknown(_)));
+        assert!(matches!(Link::parse(b"Device \"can9\" does not exist."), Link::Unknown(_)));
     }
 }

@@ -575,7 +575,7 @@ fn print_human(s: &RunSummary) {
     if let Some(can) = &s.can {
         let c = &can.counters;
         println!(
-            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), unsure {}, TPDO1 after SYNC {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
+            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), unsure {}, cycles without SYNC echo {}, drive latency seen {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
             can.node_id,
             can.iface,
             can.drive_state,
@@ -589,12 +589,13 @@ fn print_human(s: &RunSummary) {
                 None => "; IFF_ECHO unknown",
             },
             c.unsure_tpdos,
-            match (c.tpdo1_after_sync_min_ns, c.tpdo1_after_sync_max_ns) {
+            c.no_echo_cycles,
+            match (c.seen_latency_min_ns, c.seen_latency_max_ns) {
                 (Some(lo), Some(hi)) => format!(
                     "{:.0}..{:.0} us ({} clock)",
                     lo as f64 / 1e3,
                     hi as f64 / 1e3,
-                    if c.judged_on_hardware_time > 0 { "hardware" } else { "software" }
+                    if c.seen_latency_on_hardware_clock { "hardware" } else { "software" }
                 ),
                 _ => "not measured (no TPDO1 judged by its timestamps)".into(),
             },

@@ -22,6 +22,8 @@
 //!   makes the rule strict.
 //! - A driver without IFF_ECHO (vcan unless loaded with `echo=1`, slcan) echoes a frame when it is
 //!   queued: SYNC is then on the wire at least its own frame time later.
+//! - Without an echo nothing tells when SYNC left (it may wait behind other frames in the
+//!   adapter): the cycle uses none of the TPDOs that waited for it.
 
 /// When a frame was received: the kernel's software time (CLOCK_REALTIME, ns) and the
 /// controller's hardware time (its own clock, ns). 0: not given.
@@ -34,7 +36,8 @@ pub struct Stamp {
 /// What the master knows of this cycle's SYNC.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SyncMark {
-    /// The software clock just before SYNC was handed to the kernel (0: no SYNC this cycle).
+    /// The software clock just before SYNC was handed to the kernel (0: no SYNC this cycle): an
+    /// echo of the previous SYNC that comes back only now is not taken for this one's.
     pub sent_sw: u64,
     /// Its echo, once it is back.
     pub echo: Option<Stamp>,
@@ -79,13 +82,15 @@ pub struct Rule {
 }
 
 impl Rule {
-    /// The default allowances: 5 us for hardware timestamps, 50 us of reordering within a batch.
+    /// The default allowances: 5 us for hardware timestamps, 20 us of reordering within a batch
+    /// (less than SYNC's own frame time at 1 Mbit/s, so a TPDO that ended before SYNC began is
+    /// still told).
     pub fn new(min_latency: u64, sync_wire: u64, echo_at_tx_complete: bool, allowance_sw: Option<u64>) -> Rule {
-        Rule { min_latency, sync_wire, echo_at_tx_complete, allowance_sw, allowance_hw: 5_000, reorder: 50_000 }
+        Rule { min_latency, sync_wire, echo_at_tx_complete, allowance_sw, allowance_hw: 5_000, reorder: 20_000 }
     }
 
     /// Judges a TPDO received at `at` whose shortest frame time is `frame_wire` (ns), against
-    /// the cycle's SYNC. Unknown timestamps decide nothing (`Fresh`). Returns the verdict, the
+    /// the cycle's SYNC and its echo. Unknown timestamps or no echo decide nothing (`Fresh`). Returns the verdict, the
     /// clock it was judged on, and the TPDO's time after the SYNC's end (ns, negative: before).
     pub fn judge(&self, sync: &SyncMark, at: Stamp, frame_wire: u64) -> (Verdict, Option<(Clock, i64)>) {
         let echo = sync.echo.unwrap_or_default();
@@ -94,10 +99,9 @@ impl Rule {
         } else if echo.sw != 0 && at.sw != 0 {
             let queued = if self.echo_at_tx_complete { 0 } else { self.sync_wire };
             (Clock::Software, echo.sw.max(sync.sent_sw) + queued, at.sw)
-        } else if sync.sent_sw != 0 && at.sw != 0 {
-            // No echo (yet): SYNC left no sooner than it was handed over plus its frame time.
-            (Clock::Software, sync.sent_sw + self.sync_wire, at.sw)
         } else {
+            // No echo: nothing tells when SYNC left (it may still wait behind other frames), so
+            // the cycle uses no TPDO that waited for one; here nothing is decided.
             return (Verdict::Fresh, None);
         };
         let after = t as i64 - reference as i64;
@@ -171,10 +175,10 @@ mod tests {
         let r = Rule::new(0, SYNC, true, None);
         let m = mark(Some(sw(ECHO)));
         assert_eq!(verdict(&r, &m, sw(ECHO)), Verdict::Unsure, "equal timestamps");
-        assert_eq!(verdict(&r, &m, sw(ECHO - 30 * US)), Verdict::Unsure, "the answer first in the batch");
+        assert_eq!(verdict(&r, &m, sw(ECHO - 15 * US)), Verdict::Unsure, "the answer first in the batch");
         assert_eq!(verdict(&r, &m, sw(ECHO + T1)), Verdict::Fresh);
-        // One received well before the echo was on the wire before SYNC.
-        assert_eq!(verdict(&r, &m, sw(ECHO - 60 * US)), Verdict::Late);
+        // One that ended before SYNC began (SYNC's own frame time before its echo) is told.
+        assert_eq!(verdict(&r, &m, sw(ECHO - SYNC)), Verdict::Late);
     }
 
     #[test]
@@ -194,14 +198,9 @@ mod tests {
     }
 
     #[test]
-    fn without_an_echo_the_send_time_bounds_it() {
+    fn without_an_echo_or_times_nothing_is_decided() {
         let r = Rule::new(0, SYNC, true, Some(20 * US));
-        let m = mark(None);
-        // SYNC handed over at sent_sw: it ended at least its frame time later.
-        let earliest = m.sent_sw + SYNC + T1;
-        assert_eq!(verdict(&r, &m, sw(earliest)), Verdict::Fresh);
-        assert_eq!(verdict(&r, &m, sw(m.sent_sw - US)), Verdict::Late);
-        // No SYNC sent (a stopped master) and no times: nothing is decided.
+        assert_eq!(r.judge(&mark(None), sw(ECHO - 500 * US), T1), (Verdict::Fresh, None));
         assert_eq!(r.judge(&SyncMark::default(), sw(ECHO), T1), (Verdict::Fresh, None));
         assert_eq!(r.judge(&mark(Some(sw(ECHO))), Stamp::default(), T1), (Verdict::Fresh, None));
     }

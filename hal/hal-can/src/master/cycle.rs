@@ -21,7 +21,7 @@ impl CanHal {
     /// Handles one received frame (received at `ts`, the kernel's times); TPDOs of this cycle go
     /// into `t1`/`t2`. In a cycle's wait, a TPDO that comes before the SYNC's echo waits for it
     /// (adapters that batch hand answers over before the echo): it is judged once the echo is
-    /// back, or by the send time when the wait ends without it.
+    /// back, and not used when the wait ends without it.
     pub(super) fn handle(
         &mut self,
         f: Received,
@@ -47,7 +47,9 @@ impl CanHal {
                 // Our SYNC's echo: the time this cycle's answers are measured from. (Without the
                 // socket's MSG_CONFIRM flag an echo cannot be told from another producer's SYNC;
                 // one echo that comes back only after its cycle is ignored.)
-                if in_cycle && self.sync.echo.is_none() {
+                // An echo stamped before this SYNC was sent is an earlier SYNC's, come back late.
+                let stale = ts.sw != 0 && ts.sw < self.sync.sent_sw;
+                if in_cycle && self.sync.echo.is_none() && !stale {
                     self.sync.echo = Some(ts);
                     self.judge_waiting(t1, t2);
                 }
@@ -55,11 +57,12 @@ impl CanHal {
             Received::Data { id, len, data } => {
                 let d = &data[..len];
                 if id == cob::TPDO1 + n || id == cob::TPDO2 + n {
-                    if in_cycle
-                        && self.holding
-                        && let Some(slot) = self.waiting.iter_mut().find(|w| w.is_none())
-                    {
-                        *slot = Some((f, ts));
+                    if in_cycle && self.holding {
+                        match self.waiting.iter_mut().find(|w| w.is_none()) {
+                            Some(slot) => *slot = Some((f, ts)),
+                            // More TPDOs before the echo than one cycle has: none can be placed.
+                            None => self.counters.unattributed_tpdos += 1,
+                        }
                         return;
                     }
                     let first = id == cob::TPDO1 + n;
@@ -136,6 +139,15 @@ impl CanHal {
         }
     }
 
+    /// The window ended without the SYNC's echo (or SYNC was never sent): nothing tells the TPDOs
+    /// that came from an earlier SYNC's, so none is used.
+    fn drop_waiting(&mut self) {
+        self.holding = false;
+        self.counters.no_echo_cycles += 1;
+        let n = std::mem::take(&mut self.waiting).iter().flatten().count();
+        self.counters.unattributed_tpdos += n as u64;
+    }
+
     /// Whether TPDO1 (`first`) or TPDO2 of `len` bytes, received at `ts`, answers an earlier SYNC
     /// than this cycle's. Outside a cycle's wait: when the cycle ended without it (one the cycle
     /// had is a duplicate). Inside: by the kernel's timestamps against the SYNC
@@ -153,12 +165,19 @@ impl CanHal {
         let (verdict, after) = self.rule.judge(&self.sync, ts, shortest.as_nanos() as u64);
         let c = &mut self.counters;
         if let Some((clock, after)) = after {
-            if clock == Clock::Hardware {
+            let hw = clock == Clock::Hardware;
+            if hw {
                 c.judged_on_hardware_time += 1;
             }
-            if verdict != Verdict::Late && first {
-                c.tpdo1_after_sync_min_ns = Some(c.tpdo1_after_sync_min_ns.map_or(after, |m| m.min(after)));
-                c.tpdo1_after_sync_max_ns = Some(c.tpdo1_after_sync_max_ns.map_or(after, |m| m.max(after)));
+            if verdict != Verdict::Late && first && (hw || !c.seen_latency_on_hardware_clock) {
+                let seen = if hw { after } else { after - shortest.as_nanos() as i64 };
+                if hw && !c.seen_latency_on_hardware_clock {
+                    // The hardware clock's figures replace the software clock's.
+                    (c.seen_latency_min_ns, c.seen_latency_max_ns) = (None, None);
+                    c.seen_latency_on_hardware_clock = true;
+                }
+                c.seen_latency_min_ns = Some(c.seen_latency_min_ns.map_or(seen, |m| m.min(seen)));
+                c.seen_latency_max_ns = Some(c.seen_latency_max_ns.map_or(seen, |m| m.max(seen)));
             }
         }
         match verdict {
@@ -194,8 +213,9 @@ impl CanHal {
         if !self.silenced {
             self.holding = true;
             self.sync.sent_sw = realtime_ns();
-            self.send(self.s.can.sync_id, &[]);
-            self.counters.syncs_sent += 1;
+            if self.send(self.s.can.sync_id, &[]) {
+                self.counters.syncs_sent += 1;
+            }
         }
         let wait = self.s.tpdo_wait();
         let start = Instant::now();
@@ -214,8 +234,7 @@ impl CanHal {
             let _ = self.bus.wait_readable(left.as_nanos() as u64);
         }
         if self.holding {
-            // The echo never came in the window: what waited for it is judged by the send time.
-            self.judge_waiting(&mut t1, &mut t2);
+            self.drop_waiting();
         }
         // The drive's heartbeat (three periods) or guard answers (its life time): silence beyond
         // is a lost drive.

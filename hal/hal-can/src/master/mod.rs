@@ -117,7 +117,8 @@ pub struct Counters {
     pub tpdo_missing_cycles: u64,
     /// Frames on the node's COB-IDs with a wrong length (rejected).
     pub rejected_length: u64,
-    /// A second TPDO within a cycle, or one after a cycle that had it (rejected).
+    /// The earlier of two TPDOs within a cycle (replaced by the later), or one after a cycle that
+    /// had it (rejected).
     pub rejected_duplicate: u64,
     /// TPDOs that answer an earlier SYNC than the cycle's (dropped, never used): after the
     /// cycle's TPDO window, or inside it but before the cycle's SYNC could have been answered, by
@@ -132,14 +133,25 @@ pub struct Counters {
     /// TPDOs judged on the controller's hardware clock (the rest on the kernel's software one).
     #[serde(default)]
     pub judged_on_hardware_time: u64,
-    /// The shortest and longest time from the SYNC's end (its echo, or its send time plus its
-    /// frame time) to a kept TPDO1's receipt, ns, on the clock it was judged on: what the
-    /// timestamps resolve, to set `can.drive_min_latency_us` and `can.timestamp_allowance_us`
-    /// by. `None`: no TPDO1 was judged.
+    /// Cycles whose SYNC was not sent (the kernel refused it) or whose echo did not come back in
+    /// the TPDO window: their TPDOs cannot be told from an earlier SYNC's and are not used.
     #[serde(default)]
-    pub tpdo1_after_sync_min_ns: Option<i64>,
+    pub no_echo_cycles: u64,
+    /// TPDOs dropped in those cycles.
     #[serde(default)]
-    pub tpdo1_after_sync_max_ns: Option<i64>,
+    pub unattributed_tpdos: u64,
+    /// The drive's latency as the timestamps show it, in `can.drive_min_latency_us`'s terms: the
+    /// shortest and longest time from SYNC's end to a kept TPDO1, less TPDO1's own frame time
+    /// on the software clock (the hardware clock's bound leaves it out), ns. The hardware
+    /// clock's figures when any TPDO1 was judged on it, else the software clock's. `None`: no
+    /// TPDO1 was judged by its timestamps.
+    #[serde(default)]
+    pub seen_latency_min_ns: Option<i64>,
+    #[serde(default)]
+    pub seen_latency_max_ns: Option<i64>,
+    /// Whether the figures above are the hardware clock's.
+    #[serde(default)]
+    pub seen_latency_on_hardware_clock: bool,
 
     /// SDO answers nobody asked for.
     pub unexpected_sdo: u64,
@@ -237,8 +249,10 @@ pub struct CanHal {
     factors: DriveFactors,
 }
 
-/// Takes a decoded TPDO into this cycle's slot, or counts why not: a second one in the cycle (or
-/// one outside a cycle) is a duplicate, an undecodable one has the wrong length.
+/// Takes a decoded TPDO into this cycle's slot, or counts why not: of two in one cycle the later
+/// replaces the earlier (a drive sends a PDO's instances in order, so the earlier answered an
+/// earlier SYNC) and the earlier counts as a duplicate, as does one outside a cycle; an
+/// undecodable one has the wrong length.
 fn take<T>(
     r: Result<T, crate::FrameError>,
     slot: &mut Option<T>,
@@ -250,6 +264,10 @@ fn take<T>(
     match r {
         Ok(t) if in_cycle && slot.is_none() => {
             *received += 1;
+            *slot = Some(t);
+        }
+        Ok(t) if in_cycle => {
+            *duplicate += 1;
             *slot = Some(t);
         }
         Ok(_) => *duplicate += 1,
@@ -274,25 +292,34 @@ impl CanHal {
         // as this cycle's (the report says which the bus was).
         let echo_on_tx_complete = crate::bus::echo_on_tx_complete(&s.can.iface);
         let mut bus_warnings = Vec::new();
-        match crate::bus::adapter_bitrate(&s.can.iface) {
-            crate::bus::AdapterBitrate::Set(b) if b != s.can.bitrate => {
-                return Err(BootError::Bitrate { iface_bitrate: b, configured: s.can.bitrate });
-            }
-            crate::bus::AdapterBitrate::Unknown(why) => bus_warnings.push(format!(
-                "the adapter's bit rate could not be read ({why}): can.bitrate = {} is taken as the bus's",
+        let link = crate::bus::Link::read(&s.can.iface);
+        if let Some(b) = link.bitrate_mismatch(s.can.bitrate) {
+            return Err(BootError::Bitrate { iface_bitrate: b, configured: s.can.bitrate });
+        }
+        match &link {
+            crate::bus::Link::Unknown(why) => bus_warnings.push(format!(
+                "the interface could not be read ({why}): can.bitrate = {} is taken as the bus's, and its timestamps as a hardware adapter's",
+                s.can.bitrate
+            )),
+            crate::bus::Link::Controller { bitrate: None } => bus_warnings.push(format!(
+                "the adapter reports no bit rate: can.bitrate = {} is taken as the bus's",
                 s.can.bitrate
             )),
             _ => {}
         }
-        let virtual_iface = crate::bus::is_virtual(&s.can.iface);
+        let virtual_iface = link == crate::bus::Link::Virtual;
         let hw_stamps = bus.has_hw_timestamps();
         // A virtual interface's timestamps are exact; a hardware adapter's software ones may be
         // batched (see `attribute`): the batching default unless the config says otherwise.
         let allowance = s.can.timestamp_allowance.or(virtual_iface.then_some(Duration::from_micros(50)));
-        if !virtual_iface && !hw_stamps && allowance.is_none() {
-            bus_warnings.push(
-                "the adapter gives no hardware timestamps: a TPDO of an earlier SYNC is told apart only when it came before this SYNC's echo (can.timestamp_allowance_us makes the check strict where the adapter does not batch)".into(),
-            );
+        let shortest_tpdo = crate::timing::wire(crate::timing::frame_bits_min(5), s.can.bitrate);
+        match s.can.timestamp_allowance {
+            Some(a) if !virtual_iface && a < shortest_tpdo => bus_warnings.push(format!(
+                "can.timestamp_allowance_us = {} is less than TPDO2's frame time ({} us): where the adapter hands the echo and an answer over together it drops good answers as late (their count is in the report)",
+                a.as_micros(),
+                shortest_tpdo.as_micros()
+            )),
+            _ => {}
         }
         let sync_wire = crate::timing::wire(crate::timing::frame_bits_min(0), s.can.bitrate);
         let rule = attribute::Rule::new(
@@ -422,11 +449,18 @@ impl CanHal {
         if self.s.lockstep { limit.max(Duration::from_secs(2)) } else { limit }
     }
 
-    fn send(&mut self, id: u32, data: &[u8]) {
+    /// Sends a frame; whether the kernel took it (a refusal is counted, never fatal here).
+    fn send(&mut self, id: u32, data: &[u8]) -> bool {
         match self.bus.send(id, data) {
-            Ok(()) => {}
-            Err(e) if e.raw_os_error() == Some(libc::ENOBUFS) => self.counters.tx_enobufs += 1,
-            Err(_) => self.counters.tx_errors += 1,
+            Ok(()) => true,
+            Err(e) if e.raw_os_error() == Some(libc::ENOBUFS) => {
+                self.counters.tx_enobufs += 1;
+                false
+            }
+            Err(_) => {
+                self.counters.tx_errors += 1;
+                false
+            }
         }
     }
 
@@ -520,6 +554,19 @@ impl Hal for CanHal {
                 e => CanError::Boot(e),
             }
         })?;
+        // What the walk's cycles showed of the timestamps, for the operator.
+        if self.rule.allowance_sw.is_none() && self.counters.judged_on_hardware_time == 0 {
+            self.warn(format!(
+                "TPDOs are judged on software timestamps ({}): a TPDO of an earlier SYNC is told apart only when it came before this SYNC's echo; can.timestamp_allowance_us makes the check strict where the adapter does not batch",
+                if self.hw_stamps { "the adapter stamps received frames but not SYNC's echo" } else { "the adapter gives no hardware timestamps" }
+            ));
+        }
+        if self.counters.no_echo_cycles > 0 {
+            self.warn(format!(
+                "{} of the walk's cycles had no SYNC echo in the TPDO window (their TPDOs were not used): is SYNC stuck behind other frames, or the bus off?",
+                self.counters.no_echo_cycles
+            ));
+        }
         self.life = Lifecycle::Active;
         Ok(())
     }

@@ -187,6 +187,10 @@ pub struct DriveReport {
     /// modelled bus (a PDO's transmit buffer holds one frame): the bus could not carry them.
     #[serde(default)]
     pub answers_dropped: u64,
+    /// Synchronous answers not sent because their SYNC's window (0x1007) closed before the bus
+    /// was free for them.
+    #[serde(default)]
+    pub answers_expired: u64,
     pub sdo_requests: u64,
     pub sdo_aborts: u64,
     /// SDO requests left unanswered in NMT stopped.
@@ -422,6 +426,7 @@ impl VirtualDrive {
             self.send(id, &data[..len]);
         }
         self.report.answers_dropped = self.wire.overruns;
+        self.report.answers_expired = self.wire.expired;
     }
 
     /// Runs until `stop` is set; returns what happened.

@@ -202,6 +202,7 @@ impl VirtualDrive {
     }
 
     fn publish_sync_tpdos(&mut self) {
+        self.wire.window = std::time::Duration::from_micros(self.od.get(0x1007, 0) as u64);
         if self.mute > 0 {
             self.mute -= 1;
             self.od.set(0x2002, 0, self.mute);

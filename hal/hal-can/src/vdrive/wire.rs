@@ -26,6 +26,10 @@ struct Queued {
     start: Instant,
     /// Whether it has taken the bus (its start is past): then nothing moves it.
     started: bool,
+    /// The end of its SYNC's synchronous window (0x1007): not on the bus by then, it is dropped.
+    expires: Option<Instant>,
+    /// The end of the SYNC it answers.
+    sync_done: Instant,
     /// Its place in the queue (the oldest is dropped when it is full).
     seq: u64,
     id: u32,
@@ -48,15 +52,29 @@ pub struct Wire {
     busy_until: Instant,
     /// In the order they were queued (which is the order they take the bus).
     queue: [Option<Queued>; QUEUE],
-    /// Answers whose data a newer one overwrote before they took the bus (the transmit object
-    /// still held the last; a real drive's PDO buffer does the same, and flags a transmit overflow).
+    /// Answers whose data a newer one overwrote before they were ready (a PDO's buffer holds one
+    /// frame until it is handed to the controller).
     pub overruns: u64,
+    /// Synchronous answers dropped because their SYNC's window (0x1007) closed before they could
+    /// take the bus (CiA 301: a drive discards them).
+    pub expired: u64,
+    /// The synchronous window 0x1007 (zero: none), as the drive's dictionary holds it.
+    pub window: Duration,
     queued: u64,
 }
 
 impl Wire {
     pub fn new(bitrate: u32, latency: Duration) -> Wire {
-        Wire { bitrate, latency, busy_until: Instant::now(), queue: [None; QUEUE], overruns: 0, queued: 0 }
+        Wire {
+            bitrate,
+            latency,
+            busy_until: Instant::now(),
+            queue: [None; QUEUE],
+            overruns: 0,
+            expired: 0,
+            window: Duration::ZERO,
+            queued: 0,
+        }
     }
 
     fn time(&self, id: u32, data: &[u8]) -> Duration {
@@ -65,6 +83,20 @@ impl Wire {
 
     /// Answers that have taken the bus by `now` hold it until they end.
     fn settle(&mut self, now: Instant) {
+        let mut dropped = false;
+        for slot in self.queue.iter_mut() {
+            if let Some(q) = slot
+                && !q.started
+                && q.expires.is_some_and(|e| e <= now && q.start > e)
+            {
+                *slot = None;
+                self.expired += 1;
+                dropped = true;
+            }
+        }
+        if dropped {
+            self.reschedule();
+        }
         for q in self.queue.iter_mut().flatten() {
             if !q.started && q.start <= now {
                 q.started = true;
@@ -126,7 +158,8 @@ impl Wire {
     }
 
     /// Queues an answer to the SYNC that ended on the wire at `sync_done`: it takes the bus after
-    /// the drive's latency, once the answers before it and whatever is on the bus have ended.
+    /// the drive's latency, once the answers before it and whatever is on the bus have ended, and
+    /// is dropped if that is after the synchronous window.
     pub fn answer(&mut self, sync_done: Instant, id: u32, data: &[u8]) {
         let now = Instant::now();
         self.settle(now);
@@ -136,14 +169,39 @@ impl Wire {
         let ready = sync_done + self.latency;
         self.queued += 1;
         let seq = self.queued;
-        let q = Queued { ready, time: self.time(id, data), start: ready, started: false, seq, id, data: d, len };
-        // The same PDO still waiting for the bus: its buffer takes the newer data, and it keeps its
-        // place (it was ready first). Once on the wire, a frame is not touched.
-        if let Some(p) = self.queue.iter_mut().flatten().find(|p| p.id == id && !p.started) {
+        let expires = (!self.window.is_zero()).then(|| sync_done + self.window);
+        let q = Queued {
+            ready,
+            time: self.time(id, data),
+            start: ready,
+            started: false,
+            expires,
+            sync_done,
+            seq,
+            id,
+            data: d,
+            len,
+        };
+        // The same PDO not yet handed to the controller (not ready): its buffer takes the newer
+        // data, which is ready only when the newer SYNC's answer is (two masters' SYNCs close
+        // together, or a drive slower than the period). One already handed over is sent as it
+        // is, and the newer follows it (as a CANopenNode-based drive does: the mailbox keeps its
+        // frame, the buffer the new one).
+        // Frames of one SYNC are all sent (the test hooks' garbled and duplicate ones).
+        if let Some(p) = self
+            .queue
+            .iter_mut()
+            .flatten()
+            .find(|p| p.id == id && !p.started && p.ready > now && p.sync_done < sync_done)
+        {
             self.overruns += 1;
             p.data = d;
             p.len = len;
             p.time = q.time;
+            p.expires = q.expires;
+            p.ready = q.ready;
+            p.seq = q.seq;
+            p.sync_done = q.sync_done;
             self.reschedule();
             return;
         }
@@ -251,10 +309,14 @@ mod tests {
         }
         w.answer(t0, 0x281, &[9; 5]);
         assert_eq!(w.overruns, 2, "two overwritten");
+        // The newest data is ready only when its own SYNC's answer is: after TPDO2 (of the first).
+        let tpdo1_end = t0 + Duration::from_millis(52) + Duration::from_micros(100 * frame_bits(0x181, &[0; 4]) as u64);
+        assert!(w.next_due().is_some_and(|d| d < tpdo1_end), "TPDO2 goes first");
         let far = t0 + Duration::from_secs(1);
         let first = w.pop_due(far).unwrap();
-        assert_eq!((first.0, u32::from_le_bytes(first.1[..4].try_into().unwrap())), (0x181, 2), "the newest data");
-        assert_eq!(w.pop_due(far).map(|f| f.0), Some(0x281));
+        assert_eq!(first.0, 0x281);
+        let second = w.pop_due(far).unwrap();
+        assert_eq!((second.0, u32::from_le_bytes(second.1[..4].try_into().unwrap())), (0x181, 2), "the newest data");
         assert_eq!(w.pop_due(far), None, "one frame per PDO");
         // Once a frame has taken the bus, the next answer queues behind it.
         let t1 = far + Duration::from_secs(1);
@@ -265,5 +327,36 @@ mod tests {
         assert_eq!(w.overruns, 2, "the one on the wire is not overwritten");
         assert_eq!(w.pop_due(t1 + Duration::from_secs(1)).map(|f| f.1[0]), Some(1));
         assert_eq!(w.pop_due(t1 + Duration::from_secs(2)).map(|f| f.1[0]), Some(2));
+    }
+
+    #[test]
+    fn a_frame_handed_to_the_controller_is_sent_and_the_newer_follows_it() {
+        // 10 kbit/s, no latency; the answers' SYNC is a second ago, so they are ready (handed to
+        // the controller) at once, but a long frame holds the bus.
+        let mut w = Wire::new(10_000, Duration::ZERO);
+        let sync = Instant::now() - Duration::from_secs(1);
+        let now = Instant::now();
+        w.seen(now, 0x601, &[0; 8]);
+        w.answer(sync, 0x181, &[1; 8]);
+        w.answer(sync, 0x181, &[2; 8]);
+        assert_eq!(w.overruns, 0, "the first was handed over: not overwritten");
+        let far = now + Duration::from_secs(5);
+        assert_eq!(w.pop_due(far).map(|f| f.1[0]), Some(1), "the stale one first");
+        assert_eq!(w.pop_due(far).map(|f| f.1[0]), Some(2), "then the newer");
+    }
+
+    #[test]
+    fn an_answer_that_cannot_go_inside_the_synchronous_window_is_dropped() {
+        // 10 kbit/s: an 8-byte frame takes ~11-13.5 ms. A 5 ms window: TPDO1 starts at once
+        // and goes; TPDO2, waiting behind it, cannot start by the window's end.
+        let mut w = Wire::new(10_000, Duration::ZERO);
+        w.window = Duration::from_millis(5);
+        let sync = Instant::now();
+        w.answer(sync, 0x181, &[1; 8]);
+        w.answer(sync, 0x281, &[2; 5]);
+        let far = sync + Duration::from_secs(1);
+        assert_eq!(w.pop_due(far).map(|f| f.0), Some(0x181));
+        assert_eq!(w.pop_due(far), None, "TPDO2 was dropped");
+        assert_eq!(w.expired, 1);
     }
 }
