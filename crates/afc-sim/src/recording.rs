@@ -41,6 +41,11 @@ pub struct Outcome {
     pub saturated: u64,
     /// The flags of every sample, OR-ed ([`afcmac::flags`]).
     pub flags: u32,
+    /// The largest |e_s| (the sliding variable of the adaptive laws) over the run.
+    pub max_abs_e_s: f64,
+    /// The smallest and largest `D_hat` the commands used.
+    pub d_hat_min: f64,
+    pub d_hat_max: f64,
 }
 
 impl Outcome {
@@ -57,12 +62,17 @@ struct FlagCount {
     first_safe_output: Option<u64>,
     saturated: u64,
     flags: u32,
+    max_e_s: f64,
+    d_hat: Option<(f64, f64)>,
 }
 
 impl FlagCount {
     #[inline(always)]
-    fn push(&mut self, k: u64, f: u32) {
+    fn push(&mut self, k: u64, f: u32, e_s: f64, d_hat: f64) {
         self.flags |= f;
+        self.max_e_s = self.max_e_s.max(e_s.abs());
+        let (lo, hi) = self.d_hat.unwrap_or((d_hat, d_hat));
+        self.d_hat = Some((lo.min(d_hat), hi.max(d_hat)));
         if f & flags::SAFE_OUTPUT != 0 {
             self.safe_outputs += 1;
             self.first_safe_output.get_or_insert(k);
@@ -85,7 +95,7 @@ fn drive(cfg: &Config, mut at_chunk: impl FnMut(&Simulation), mut progress: impl
         at_chunk(&sim);
         sim.run_to(sim.k() + CHUNK, |k, out| {
             summary.push(k, out.e, out.u, out.d_hat, out.w_norm);
-            count.push(k, out.flags);
+            count.push(k, out.flags, out.e_s, out.d_hat);
         });
         progress(sim.k(), sim.steps());
     }
@@ -96,6 +106,9 @@ fn drive(cfg: &Config, mut at_chunk: impl FnMut(&Simulation), mut progress: impl
         first_safe_output_s: count.first_safe_output.map(|k| k as f64 * cfg.run.sample_period),
         saturated: count.saturated,
         flags: count.flags,
+        max_abs_e_s: count.max_e_s,
+        d_hat_min: count.d_hat.map_or(f64::NAN, |d| d.0),
+        d_hat_max: count.d_hat.map_or(f64::NAN, |d| d.1),
     }
 }
 

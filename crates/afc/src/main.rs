@@ -11,6 +11,7 @@ mod pulse;
 mod reproduce;
 mod runtime;
 mod sim;
+mod tune;
 mod units;
 
 use std::path::PathBuf;
@@ -79,6 +80,10 @@ enum Command {
     /// bounded experiment run as `afc run` runs the controller; write the report, the fit figure
     /// and a config fragment for `afc sim --with`.
     Identify(identify::IdentifyArgs),
+    /// Choose the AFCMAC's settings for an identified axis (`--identified identify.json`) at the
+    /// config's rate and the identified delay, check them in simulation over an uncertainty set,
+    /// print the reasons and write the tuned config; `--check` judges the config's own settings.
+    Tune(tune::TuneArgs),
     /// The HAL process: owns the period, reads the plant, publishes the state, applies commands.
     Hal(runtime::hal::HalArgs),
     /// The controller process: answers each state sample with an AFCMAC command.
@@ -131,6 +136,7 @@ fn main() -> ExitCode {
         Command::Reproduce { configs, out, no_plots } => reproduce::run(configs, &out, !no_plots),
         Command::Run(a) => runtime::run::run(a),
         Command::Identify(a) => identify::run(a),
+        Command::Tune(a) => tune::run(a),
         Command::Hal(a) => runtime::hal::run(a),
         Command::Controller(a) => runtime::controller::run(a),
         Command::Logger(a) => runtime::logger::run(a),
