@@ -332,21 +332,23 @@ fn simulate(
         .collect()
 }
 
-/// The tuned keys, each with its value as TOML (exact: Rust's shortest round-trip form).
+/// The tuned keys, each with its value as TOML (exact: Rust's shortest round-trip form) and a
+/// comment.
 fn tuned_keys(s: &Settings) -> Vec<(&'static str, String)> {
     let f = |v: f64| format!("{v:?}");
+    let l = s.c[1] / 2.0;
     vec![
-        ("compensation", "\"smooth\"".into()),
-        ("c", format!("[{}, {}]", f(s.c[0]), f(s.c[1]))),
-        ("q", format!("[[{}, {}], [{}, {}]]", f(s.q[0][0]), f(s.q[0][1]), f(s.q[1][0]), f(s.q[1][1]))),
-        ("d", format!("[{}, {}]", f(s.d[0]), f(s.d[1]))),
-        ("g", f(s.g)),
-        ("gamma1", f(s.gamma1)),
-        ("gamma2", f(s.gamma2)),
-        ("d_hat0", f(s.d_hat0)),
-        ("sigma1", f(s.sigma1)),
-        ("sigma2", f(s.sigma2)),
-        ("beta", f(s.beta)),
+        ("compensation", "\"smooth\"                 # afc tune: Theorem 2".into()),
+        ("c", format!("[{}, {}]   # afc tune: the error dynamics (s + {})^2", f(s.c[0]), f(s.c[1]), fmt_g(l))),
+        ("q", format!("[[{}, {}], [{}, {}]]   # afc tune", f(s.q[0][0]), f(s.q[0][1]), f(s.q[1][0]), f(s.q[1][1]))),
+        ("d", format!("[{}, {}]   # afc tune", f(s.d[0]), f(s.d[1]))),
+        ("g", format!("{}   # afc tune: 1 / J identified", f(s.g))),
+        ("gamma1", format!("{}   # afc tune", f(s.gamma1))),
+        ("gamma2", format!("{}   # afc tune", f(s.gamma2))),
+        ("d_hat0", format!("{}   # afc tune: N m", f(s.d_hat0))),
+        ("sigma1", format!("{}   # afc tune", f(s.sigma1))),
+        ("sigma2", format!("{}   # afc tune", f(s.sigma2))),
+        ("beta", format!("{}   # afc tune: u_r = -{} e_s inside the layer", f(s.beta), fmt_g(s.d_hat0 / s.beta))),
     ]
 }
 
