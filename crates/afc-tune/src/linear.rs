@@ -218,7 +218,7 @@ mod tests {
             plant::Plant::advance(&mut s, 0.0, 0.7, t, 200);
             let x = s.true_state();
             for i in 0..2 {
-                let expect = phi[i][0] * 0.3 + phi[i][1] * -1.0 + gamma[i] * 0.7;
+                let expect = phi[i][0] * 0.3 - phi[i][1] + gamma[i] * 0.7;
                 assert!((x[i] - expect).abs() < 1e-9, "J {j} b {b} state {i}: {} against {expect}", x[i]);
             }
         }
@@ -263,6 +263,6 @@ mod tests {
     #[test]
     fn regressor_gain_spans_the_centre_and_the_single_rules() {
         let [lo, hi] = regressor_norm2_range();
-        assert!(lo <= 117.0 / 16.0 + 1e-12 && hi >= 9.0 - 1e-12 && hi <= 9.0 + 1e-12, "{lo} {hi}");
+        assert!(lo <= 117.0 / 16.0 + 1e-12 && (hi - 9.0).abs() < 1e-12, "{lo} {hi}");
     }
 }

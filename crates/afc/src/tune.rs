@@ -31,7 +31,7 @@ pub struct TuneArgs {
     /// Where to write the tuned config [default: out/tune-CONFIG-NAME/tuned.toml].
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
-    /// Judge the config's own [controller] settings instead of choosing them (exit status 1 if
+    /// Judge the config's own `[controller]` settings instead of choosing them (exit status 1 if
     /// any check fails); nothing is written.
     #[arg(long)]
     pub check: bool,

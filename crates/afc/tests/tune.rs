@@ -202,4 +202,19 @@ fn a_torque_limit_too_small_for_the_reference_is_refused_naming_the_shortfall() 
     assert_eq!(v["problem"]["torque_limit_source"].as_str(), Some("hal.command_limit"));
     assert!(stderr.contains(&format!("short by {} N m", fmt_g(shortfall))), "{stderr}");
     assert!(v["written"].is_null() && !written.exists(), "a refused tuning wrote a config");
+
+    // Input it cannot tune for is an error that says what to change, before any work.
+    let refuse = |name: &str, text: String, says: &str| {
+        let path = out.with_file_name(name);
+        std::fs::write(&path, text).unwrap();
+        let o = afc().arg("tune").arg(&path).arg("--identified").arg(&report).output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains(says), "{name}: {stderr}");
+    };
+    refuse("no-limit.toml", text.replace("[hal]\ncommand_limit = 2\n", ""), "no torque limit");
+    refuse(
+        "other-rate.toml",
+        text.replace("sample_period = 0.02", "sample_period = 0.01"),
+        "identified at a sample period of 0.02 s, the config runs at 0.01 s",
+    );
 }
