@@ -188,15 +188,8 @@ impl Problem {
             let (j, b, fc) = self.scaled(&c);
             for (k, r) in self.reference.iter().enumerate() {
                 let [v, a] = *r;
-                let s = if v > 0.0 {
-                    1.0
-                } else if v < 0.0 {
-                    -1.0
-                } else {
-                    0.0
-                };
                 let inertia = j * a;
-                let friction = b * v + fc * s;
+                let friction = b * v + fc * sgn0(v);
                 // The constant torque adds to whichever sign the motion needs.
                 let sign = if inertia + friction >= 0.0 { 1.0 } else { -1.0 };
                 let offset = self.axis.offset.abs() * sign;
@@ -214,6 +207,13 @@ impl Problem {
             offset: self.axis.offset.abs(),
             at_s: 0.0,
         })
+    }
+
+    /// The torque the reference needs at every sample on the identified axis, without feedback:
+    /// `J yd'' + b yd' + Fc sgn yd'`.
+    pub fn demand_series(&self) -> Vec<f64> {
+        let a = &self.axis;
+        self.reference.iter().map(|[v, acc]| a.inertia * acc + a.viscous * v + a.coulomb * sgn0(*v)).collect()
     }
 
     /// The torque the loop may use: the limit less its margin.
@@ -595,26 +595,11 @@ pub fn gain_at(c: &Candidate, omega_r: f64, sigma1: f64) -> f64 {
 }
 
 /// The largest |e| after the transient of the linear loop at the identified axis and `D_hat(0)`,
-/// the reference's torque demand its disturbance: how the search ranks candidates.
-pub fn linear_prediction(p: &Problem, s: &Settings) -> Result<f64, String> {
+/// the reference's torque demand ([`Problem::demand_series`]) its disturbance: how the search
+/// ranks candidates.
+pub fn linear_prediction(p: &Problem, s: &Settings, demand: &[f64]) -> Result<f64, String> {
     let (_, [k_e, k_v]) = sliding(s)?;
     let a = &p.axis;
-    let demand: Vec<f64> = p
-        .reference
-        .iter()
-        .map(|[v, acc]| {
-            a.inertia * acc
-                + a.viscous * v
-                + a.coulomb
-                    * if *v > 0.0 {
-                        1.0
-                    } else if *v < 0.0 {
-                        -1.0
-                    } else {
-                        0.0
-                    }
-        })
-        .collect();
     let axis = Axis { inertia: a.inertia, viscous: a.viscous, delay: a.delay };
     let lin = Linearised {
         k_e,
@@ -624,7 +609,7 @@ pub fn linear_prediction(p: &Problem, s: &Settings) -> Result<f64, String> {
         sigma1: s.sigma1,
         a2: linear::regressor_norm2_range()[0],
     };
-    Ok(linear::tracking_error(&axis, &lin, p.period, &demand, p.transient_end))
+    Ok(linear::tracking_error(&axis, &lin, p.period, demand, p.transient_end))
 }
 
 /// Candidates, the highest gain at the reference's frequency first: `omega_s` on a geometric
@@ -720,6 +705,7 @@ pub fn tune(p: &Problem, sim: &mut dyn Simulate, mut progress: impl FnMut(&str))
     // the rest left to the FCMAC; lowered when a simulation needs more than the limit.
     let shares = [0.8, 0.56, 0.4];
     let d_hat0 = shares[0] * usable / p.margins.d_range;
+    let demand_series = p.demand_series();
     // Phase 1: the sampled loop's margins over the set, and the bandwidth; the passing ones
     // ranked by the linear loop's tracking error.
     let mut passed: Vec<(f64, Candidate)> = Vec::new();
@@ -733,7 +719,7 @@ pub fn tune(p: &Problem, sim: &mut dyn Simulate, mut progress: impl FnMut(&str))
         if !bw.holds || !linear_holds(p, &s, planned_d_range(p, &s)).map_err(bad)? {
             continue;
         }
-        passed.push((linear_prediction(p, &s).map_err(bad)?, *c));
+        passed.push((linear_prediction(p, &s, &demand_series).map_err(bad)?, *c));
     }
     let linear_passed = passed.len();
     passed.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -779,6 +765,17 @@ pub fn tune(p: &Problem, sim: &mut dyn Simulate, mut progress: impl FnMut(&str))
     }
     reasons.truncate(8);
     Err(Refusal::NoSetting { tried: all.len(), reasons })
+}
+
+/// The sign, zero at zero (Coulomb friction at rest has no direction).
+fn sgn0(v: f64) -> f64 {
+    if v > 0.0 {
+        1.0
+    } else if v < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
 }
 
 /// Four significant digits.
