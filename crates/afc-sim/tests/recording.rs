@@ -61,6 +61,17 @@ fn the_lean_loop_gives_the_summary_of_the_stepped_records() {
         assert_eq!(bits(&lean.summary), bits(&summary_of_steps(&cfg)), "{name}");
         assert_eq!(lean.safe_outputs, 0, "{name}");
         assert!(lean.summary.wall_s > 0.0);
+        // The extremes a tuner reads, against the stepped records'.
+        let mut sim = Simulation::new(&cfg);
+        let (mut e_s, mut lo, mut hi) = (0.0f64, f64::INFINITY, f64::NEG_INFINITY);
+        while !sim.done() {
+            let r = sim.step();
+            e_s = e_s.max(r.out.e_s.abs());
+            lo = lo.min(r.out.d_hat);
+            hi = hi.max(r.out.d_hat);
+        }
+        assert_eq!((lean.max_abs_e_s, lean.d_hat_min, lean.d_hat_max), (e_s, lo, hi), "{name}");
+        assert!(e_s > 0.0 && lo < hi, "{name}: the run moved neither e_s nor D_hat");
     }
 }
 

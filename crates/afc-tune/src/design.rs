@@ -253,6 +253,8 @@ pub struct CornerModes {
 /// The sampled loop's check over the uncertainty set.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct LinearCheck {
+    /// `e_s = k_e e + k_v e'`: `[k_e, k_v] = g P b`.
+    pub e_s_gains: [f64; 2],
     /// 1/s: every mode decays at least this fast.
     pub required_decay: f64,
     pub required_damping: f64,
@@ -387,6 +389,7 @@ pub fn linear_check(p: &Problem, s: &Settings, d_range: [f64; 2]) -> Result<Line
     let margin = corners.iter().map(|c| c.margin).fold(f64::INFINITY, f64::min);
     let max_modulus = corners.iter().map(|c| c.max_modulus).fold(0.0, f64::max);
     Ok(LinearCheck {
+        e_s_gains: [k_e, k_v],
         required_decay,
         required_damping,
         required_modulus: (-required_decay * p.period).exp(),
@@ -482,27 +485,7 @@ pub fn check(
     }
     let linear = linear_check(p, s, d)?;
     if !linear.holds {
-        let w = linear.corners.iter().min_by(|a, b| a.margin.total_cmp(&b.margin)).expect("corners");
-        let m = &w.worst;
-        let what = if w.max_modulus >= 1.0 {
-            format!("unstable: |z| = {:.4} >= 1", w.max_modulus)
-        } else if m.decay < linear.required_decay {
-            format!(
-                "a mode decays at {:.3} 1/s (|z| = {:.6}), slower than the {:.3} 1/s required (|z| <= {:.6})",
-                m.decay, m.modulus, linear.required_decay, linear.required_modulus
-            )
-        } else {
-            format!(
-                "a mode at {:.2} rad/s has damping {:.3}, below the {} required",
-                m.frequency, m.damping, linear.required_damping
-            )
-        };
-        failures.push(format!(
-            "the sampled loop with its delay at {} ({} N m D_hat, |A^T h|^2 = {:.3}) is {what}",
-            w.corner.label(),
-            fmt_g(w.at_d_hat),
-            w.at_a2
-        ));
+        failures.push(linear_failure(&linear));
     }
     let bandwidth = bandwidth_check(p, s, d[1])?;
     if !bandwidth.holds
@@ -532,6 +515,31 @@ pub fn check(
     let predicted_max_abs_e = runs.iter().map(|r| finite(r.max_abs_e_after_transient)).fold(0.0, f64::max);
     let predicted_max_abs_u = runs.iter().map(|r| finite(r.max_abs_u)).fold(0.0, f64::max);
     Ok(Verdict { settings: *s, theorem2, linear, bandwidth, runs, predicted_max_abs_e, predicted_max_abs_u, failures })
+}
+
+/// The sampled loop's failure in words: where, at which `D_hat`, and what.
+fn linear_failure(linear: &LinearCheck) -> String {
+    let w = linear.corners.iter().min_by(|a, b| a.margin.total_cmp(&b.margin)).expect("corners");
+    let m = &w.worst;
+    let what = if w.max_modulus >= 1.0 {
+        format!("unstable: |z| = {:.4} >= 1", w.max_modulus)
+    } else if m.decay < linear.required_decay {
+        format!(
+            "too slow: a mode decays at {:.3} 1/s (|z| = {:.6}), below the {:.3} 1/s required (|z| <= {:.6})",
+            m.decay, m.modulus, linear.required_decay, linear.required_modulus
+        )
+    } else {
+        format!(
+            "too little damped: a mode at {:.2} rad/s has damping {:.3}, below the {} required",
+            m.frequency, m.damping, linear.required_damping
+        )
+    };
+    format!(
+        "the sampled loop with its delay at {} ({} N m D_hat, |A^T h|^2 = {:.3}) is {what}",
+        w.corner.label(),
+        fmt_g(w.at_d_hat),
+        w.at_a2
+    )
 }
 
 /// A point of the search.
@@ -664,7 +672,7 @@ impl std::fmt::Display for Refusal {
                 fmt_g(*shortfall)
             ),
             Refusal::NoSetting { tried, reasons } => {
-                write!(f, "no setting meets the margins ({tried} tried); the nearest failed because:")?;
+                write!(f, "no setting meets the margins ({tried} candidates tried):")?;
                 for r in reasons {
                     write!(f, "\n  - {r}")?;
                 }
@@ -762,6 +770,19 @@ pub fn tune(p: &Problem, sim: &mut dyn Simulate, mut progress: impl FnMut(&str))
             p.margins.damping,
             p.cap.as_ref().map_or(String::new(), |c| format!(" within the bandwidth cap ({})", c.reason))
         ));
+        // The gentlest candidate's failure says what stands in the way.
+        if let Some(c) = all.last()
+            && let Ok(s) = settings_for(p, c, d_hat0, demand.total)
+            && let Ok(l) = linear_check(p, &s, planned_d_range(p, &s))
+        {
+            let why = if l.holds { "its bandwidth is beyond the cap".to_string() } else { linear_failure(&l) };
+            reasons.push(format!(
+                "even the gentlest (lambda {}, omega_s {}, omega_i {} rad/s): {why}",
+                fmt_g(c.lambda),
+                fmt_g(c.omega_s),
+                fmt_g(c.omega_i)
+            ));
+        }
     }
     reasons.truncate(8);
     Err(Refusal::NoSetting { tried: all.len(), reasons })

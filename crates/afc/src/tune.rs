@@ -522,14 +522,27 @@ fn human(doc: &Report, id: &Identified, runs: usize, report: &Path) -> String {
     let _ =
         writeln!(o, "\n[controller]{}", doc.written.as_ref().map_or(String::new(), |w| format!(" (written to {w})")));
     let why: [(&str, String, String); 10] = [
-        ("c", format!("[{}, {}]", fmt_g(s.c[0]), fmt_g(s.c[1])), "the error dynamics s^2 + c_1 s + c_2".into()),
+        (
+            "c",
+            format!("[{}, {}]", fmt_g(s.c[0]), fmt_g(s.c[1])),
+            format!("the error dynamics s^2 + {} s + {}", fmt_g(s.c[1]), fmt_g(s.c[0])),
+        ),
         (
             "q",
             format!("[[{}, {}], [{}, {}]]", fmt_g(s.q[0][0]), fmt_g(s.q[0][1]), fmt_g(s.q[1][0]), fmt_g(s.q[1][1])),
-            format!("lambda_min(Q)/lambda_max(P) = {}", fmt_g(t2.ratio)),
+            format!(
+                "lambda_min(Q)/lambda_max(P) = {}; e_s = g P b [e, e'] = {} e + {} e'",
+                fmt_g(t2.ratio),
+                fmt_g(lin.e_s_gains[0]),
+                fmt_g(lin.e_s_gains[1])
+            ),
         ),
         ("d", format!("[{}, {}]", fmt_g(s.d[0]), fmt_g(s.d[1])), "the FCMAC's input s1 = d^T [e, e']".into()),
-        ("g", fmt_g(s.g), format!("1 / J, J = {} kg m^2 identified", fmt_g(1.0 / s.g))),
+        (
+            "g",
+            fmt_g(s.g),
+            format!("1 / J; the identified J = {} kg m^2 gives {}", fmt_g(ax.inertia), fmt_g(1.0 / ax.inertia)),
+        ),
         (
             "sigma1",
             fmt_g(s.sigma1),
@@ -552,12 +565,20 @@ fn human(doc: &Report, id: &Identified, runs: usize, report: &Path) -> String {
             "d_hat0",
             fmt_g(s.d_hat0),
             format!(
-                "the compensator's clamp; D_hat stays in [{}, {}] N m",
+                "the compensator's clamp; D_hat over the run: [{}, {}] N m",
                 fmt_g(lin.d_hat_range[0]),
                 fmt_g(lin.d_hat_range[1])
             ),
         ),
-        ("gamma1", fmt_g(s.gamma1), "the FCMAC integrates e_s: its gain J omega_s omega_i / |A^T h|^2".into()),
+        (
+            "gamma1",
+            fmt_g(s.gamma1),
+            format!(
+                "the FCMAC integrates e_s at gamma1 |A^T h|^2 = {}..{} N m/s per unit",
+                fmt_g(s.gamma1 * lin.a2_range[0]),
+                fmt_g(s.gamma1 * lin.a2_range[1])
+            ),
+        ),
         (
             "gamma2",
             fmt_g(s.gamma2),
@@ -738,7 +759,7 @@ mod tests {
     #[test]
     fn a_config_without_a_controller_table_gets_one() {
         let tuned = rewrite_controller("[run]\nduration = 1.0\n", &settings());
-        assert!(tuned.contains("\n[controller]\ncompensation = \"smooth\"\n"));
+        assert!(tuned.contains("\n[controller]\ncompensation = \"smooth\""));
         assert!(tuned.contains("beta = 0.3"));
     }
 }
