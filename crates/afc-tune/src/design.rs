@@ -880,6 +880,39 @@ mod tests {
     }
 
     #[test]
+    fn a_resonance_caps_the_error_dynamics_and_the_crossover() {
+        // Runs that always pass: what is tested is the search's choice under the cap.
+        let mut runs = |_: &Settings, corners: &[Corner]| -> Result<Vec<SimRun>, String> {
+            Ok(corners
+                .iter()
+                .map(|c| SimRun {
+                    corner: *c,
+                    max_abs_e_after_transient: 0.01,
+                    max_abs_e_tail: 0.01,
+                    max_abs_u: 0.5,
+                    max_abs_e_s: 0.1,
+                    d_hat_min: 1.0,
+                    d_hat_max: 1.0,
+                    chattering_tv_per_s: 0.0,
+                    diverged: false,
+                })
+                .collect())
+        };
+        let free = tune(&problem(), &mut runs, |_| {}).unwrap().0;
+        let allowed = 30.0;
+        assert!(free.bandwidth.crossover > allowed, "the 1 kHz loop is not limited below {allowed} rad/s anyway");
+        let mut p = problem();
+        p.cap = Some(BandwidthCap { allowed, reason: "test".into() });
+        let (v, _) = tune(&p, &mut runs, |_| {}).unwrap();
+        assert!(
+            v.bandwidth.holds && v.bandwidth.error_dynamics <= allowed && v.bandwidth.crossover <= allowed,
+            "{:?}",
+            v.bandwidth
+        );
+        assert!(v.linear.holds);
+    }
+
+    #[test]
     fn the_demand_is_the_heaviest_corner_s() {
         let p = problem();
         let d = p.demand();
