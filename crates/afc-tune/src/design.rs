@@ -21,6 +21,7 @@
 //!   D_hat(0)]` over the run: the range the linear check covers.
 
 use afcmac::Design;
+use afcmac::controller::signum0 as sgn0;
 use serde::Serialize;
 
 use crate::linear::{self, Axis, Linearised, Mode};
@@ -786,17 +787,6 @@ pub fn tune(p: &Problem, sim: &mut dyn Simulate, mut progress: impl FnMut(&str))
     }
     reasons.truncate(8);
     Err(Refusal::NoSetting { tried: all.len(), reasons })
-}
-
-/// The sign, zero at zero (Coulomb friction at rest has no direction).
-fn sgn0(v: f64) -> f64 {
-    if v > 0.0 {
-        1.0
-    } else if v < 0.0 {
-        -1.0
-    } else {
-        0.0
-    }
 }
 
 /// Four significant digits.

@@ -415,8 +415,8 @@ impl Afcmac {
     }
 }
 
-/// The signum of eq. (27): zero at zero.
-fn signum0(v: f64) -> f64 {
+/// The signum of eq. (27): zero at zero (also Coulomb friction's direction, none at rest).
+pub fn signum0(v: f64) -> f64 {
     if v > 0.0 {
         1.0
     } else if v < 0.0 {
