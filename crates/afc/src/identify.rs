@@ -69,6 +69,7 @@ pub fn run(a: IdentifyArgs) -> Result<()> {
         hal_args: Vec::new(),
         no_energise: false,
         controller_ends_run: true,
+        progress_period: None,
     };
     let mut session = Session::start(&spec, rt)?;
     let hal_status = session.supervise()?;

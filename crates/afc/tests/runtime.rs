@@ -619,3 +619,49 @@ fn a_run_that_begins_outside_its_limits_refuses_to_activate() {
     assert!(err.contains("refusing to activate") && err.contains("above limits.position_max = 1"), "{err}");
     assert!(err.contains("Jog it back into"), "the error must say how to get back into range: {err}");
 }
+
+/// The deployment's files left in /dev/shm.
+fn shm_left(deployment: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&format!("afc_{deployment}_")))
+        .collect()
+}
+
+#[test]
+fn progress_is_shown_on_a_terminal_and_nowhere_else() {
+    let _g = serial();
+    const LINE: &str = "afc run: cycle ";
+    // Off a terminal (both outputs piped): the summary and nothing extra.
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "noprog", "");
+    let child = spawn_run(&cfg, &out, &["--duration", "1.5"]);
+    let res = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&res.stdout), String::from_utf8_lossy(&res.stderr));
+    assert!(res.status.success(), "{stderr}");
+    assert!(!stderr.contains(LINE) && !stdout.contains(LINE), "progress off a terminal: {stderr}");
+    assert!(!stderr.contains('\r') && !stderr.contains("\x1b["), "terminal controls off a terminal: {stderr:?}");
+    serde_json::from_str::<RunSummary>(&stdout).expect("stdout is the JSON summary alone");
+    // On a terminal: util-linux's `script` runs it on a pseudo-terminal and copies what it drew.
+    let (cfg, out, deployment_tty) = test_config("ex1-pendulum-thm2", "prog", "");
+    let cmd =
+        format!("'{}' run '{}' --duration 1.5 --out '{}'", env!("CARGO_BIN_EXE_afc"), cfg.display(), out.display());
+    let res =
+        Command::new("script").args(["-qfec", &cmd, "/dev/null"]).stdin(Stdio::null()).output().unwrap_or_else(|e| {
+            panic!("script (util-linux, Debian's bsdutils) is needed to run afc on a terminal: {e}")
+        });
+    let tty = String::from_utf8_lossy(&res.stdout);
+    assert!(res.status.success(), "{tty}");
+    let lines: Vec<&str> = tty.split('\r').filter(|l| l.contains(LINE)).collect();
+    assert!(lines.len() >= 2, "no progress line redrawn on the terminal: {tty:?}");
+    let last = lines.last().unwrap();
+    assert!(last.contains("cycle 1500/1500") && last.contains("1.5 s of 1.5 s"), "{last:?}");
+    assert!(last.contains("misses "), "{last:?}");
+    // It subscribed before the HAL's loop: no connection was made, nor allocated, inside it;
+    // and its node was gone before the deployment's files were removed.
+    assert_eq!(hal_report(&out).rt_allocations, 0);
+    for d in [&deployment, &deployment_tty] {
+        assert!(shm_left(d).is_empty(), "{:?}", shm_left(d));
+    }
+}

@@ -9,6 +9,7 @@ pub mod hal;
 pub mod identify;
 pub mod logger;
 pub mod policy;
+pub mod progress;
 pub mod run;
 pub mod vdrive;
 

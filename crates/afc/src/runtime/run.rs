@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use afc_config::{Backend, Config, Restart, RuntimeConfig};
 use afc_report::{ControllerReport, HalReport, LatencySummary, LoggerReport, RoleSummary, RunSummary};
 use afc_rt::signals;
+
+use super::progress::Progress;
 use anyhow::{Context, Result, bail};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -210,6 +212,8 @@ pub struct Spec {
     /// itself): it is never restarted, and a HAL still running [`CONTROLLER_END_GRACE`] after it
     /// is stopped (SIGTERM: its safe stop).
     pub controller_ends_run: bool,
+    /// On a terminal, draw the progress line (`progress`) with this sample period.
+    pub progress_period: Option<f64>,
 }
 
 /// How long the HAL may take to end after a controller that ends the run has exited.
@@ -222,6 +226,7 @@ pub struct Session {
     procs: Vec<Proc>,
     vdrive: Option<Proc>,
     exposed: Vec<String>,
+    progress: Option<Progress>,
 }
 
 impl Session {
@@ -242,7 +247,19 @@ impl Session {
             no_energise: spec.no_energise,
             controller_ends_run: spec.controller_ends_run,
         };
-        let (procs, vdrive) = start(&launcher, rt, &spec.out)?;
+        // On a terminal, the progress line; it subscribes before the HAL starts.
+        let settings = afc_ipc::ServiceSettings { max_buffer: rt.logger_buffer };
+        let progress = spec.progress_period.and_then(|p| Progress::start(&rt.deployment, settings, spec.cycles, p));
+        let (procs, vdrive) = match start(&launcher, rt, &spec.out) {
+            Ok(started) => started,
+            Err(e) => {
+                if let Some(p) = progress {
+                    p.stop();
+                    let _ = afc_ipc::remove_deployment_domain(&rt.deployment);
+                }
+                return Err(e);
+            }
+        };
         // Least privilege: the deployment's segments must be this user's alone.
         let exposed = afc_ipc::shm_not_private(&rt.deployment);
         if !exposed.is_empty() {
@@ -251,17 +268,24 @@ impl Session {
                 rt.deployment
             );
         }
-        Ok(Session { launcher, rt: rt.clone(), procs, vdrive, exposed })
+        Ok(Session { launcher, rt: rt.clone(), procs, vdrive, exposed, progress })
     }
 
     /// Supervises until the HAL exits; its exit status.
     pub fn supervise(&mut self) -> Result<ExitStatus> {
-        supervise(&mut self.procs, &self.launcher, &self.rt)
+        let status = supervise(&mut self.procs, &self.launcher, &self.rt);
+        if let Some(p) = self.progress.take() {
+            p.stop();
+        }
+        status
     }
 
     /// Stops the controller, then the logger (which drains its queues first) and the virtual
     /// drive, removes the deployment's iceoryx2 files and collects the reports.
     pub fn stop(mut self) -> Result<RunSummary> {
+        if let Some(p) = self.progress.take() {
+            p.stop();
+        }
         terminate(&mut self.procs[1]);
         terminate(&mut self.procs[0]);
         if let Some(v) = self.vdrive.as_mut() {
@@ -321,6 +345,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         hal_args,
         no_energise: args.no_energise,
         controller_ends_run: false,
+        progress_period: Some(cfg.run.sample_period),
     };
     let mut session = Session::start(&spec, &rt)?;
     let hal_status = session.supervise()?;
