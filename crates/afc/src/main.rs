@@ -6,6 +6,7 @@ mod can;
 mod check;
 mod identify;
 mod log;
+mod plot;
 mod progress;
 mod pulse;
 mod reproduce;
@@ -73,6 +74,12 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Draw a real-time run's figures into its directory: those of `afc sim` from the MCAP log,
+    /// the HAL's wake-up and end-to-end latency histograms, the misses over time (PNG).
+    Plot {
+        /// The run directory of `afc run` (`out/run-DEPLOYMENT`, or its `--out`).
+        run_dir: PathBuf,
+    },
     /// Run the HAL, controller and logger as separate processes over iceoryx2, supervised.
     Run(runtime::run::RunArgs),
     /// Identify the axis behind the HAL (inertia, friction, delay, noise, resonance) with a
@@ -129,6 +136,7 @@ fn main() -> ExitCode {
         }
         Command::Batch(a) => batch::run(a),
         Command::Reproduce { configs, out, no_plots } => reproduce::run(configs, &out, !no_plots),
+        Command::Plot { run_dir } => plot::run(&run_dir),
         Command::Run(a) => runtime::run::run(a),
         Command::Identify(a) => identify::run(a),
         Command::Hal(a) => runtime::hal::run(a),

@@ -155,26 +155,63 @@ fn write_trajectory(path: &Path, rec: &Recording) -> Result<()> {
 }
 
 fn draw(dir: &Path, cfg: &Config, rec: &Recording) -> Result<()> {
-    let name = cfg.name();
     // The columns the plots draw, regenerated from the checkpoints.
     let n = rec.steps() as usize;
-    let column = || Vec::with_capacity(n);
-    let (mut t, mut y, mut yd, mut e, mut u) = (column(), column(), column(), column(), column());
-    let (mut uf, mut ur, mut dh) = (column(), column(), column());
-    let mut weights: Vec<Vec<f64>> = (0..WEIGHTS).map(|_| column()).collect();
+    let mut c = Columns::with_capacity(n);
+    let mut weights: Vec<Vec<f64>> = (0..WEIGHTS).map(|_| Vec::with_capacity(n)).collect();
     rec.replay(|r| {
-        t.push(r.t);
-        y.push(r.y);
-        yd.push(r.yd);
-        e.push(r.out.e);
-        u.push(r.out.u);
-        uf.push(r.out.u_fcmac);
-        ur.push(r.out.u_r);
-        dh.push(r.out.d_hat);
+        c.push(r.t, r.y, r.yd, r.out.e, r.out.u, r.out.u_fcmac, r.out.u_r, r.out.d_hat);
         for (c, w) in weights.iter_mut().zip(&r.w) {
             c.push(*w);
         }
     });
+    draw_figures(dir, &cfg.name(), &c, &Weights::Each(weights))
+}
+
+/// The time series of the figures `afc sim` draws, one entry per sample: from a simulation's
+/// records, or (`afc plot`) from a run's logged commands.
+#[derive(Debug, Default)]
+pub struct Columns {
+    pub t: Vec<f64>,
+    pub y: Vec<f64>,
+    pub yd: Vec<f64>,
+    pub e: Vec<f64>,
+    pub u: Vec<f64>,
+    pub u_fcmac: Vec<f64>,
+    pub u_r: Vec<f64>,
+    pub d_hat: Vec<f64>,
+}
+
+impl Columns {
+    pub fn with_capacity(n: usize) -> Columns {
+        let c = || Vec::with_capacity(n);
+        Columns { t: c(), y: c(), yd: c(), e: c(), u: c(), u_fcmac: c(), u_r: c(), d_hat: c() }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(&mut self, t: f64, y: f64, yd: f64, e: f64, u: f64, u_fcmac: f64, u_r: f64, d_hat: f64) {
+        self.t.push(t);
+        self.y.push(y);
+        self.yd.push(yd);
+        self.e.push(e);
+        self.u.push(u);
+        self.u_fcmac.push(u_fcmac);
+        self.u_r.push(u_r);
+        self.d_hat.push(d_hat);
+    }
+}
+
+/// The weights' figure: each of the twelve (a simulation keeps them), or their norm alone (what
+/// a run's log carries).
+#[derive(Debug)]
+pub enum Weights {
+    Each(Vec<Vec<f64>>),
+    Norm(Vec<f64>),
+}
+
+/// Writes response.png, error.png, control.png (u, u_FCMAC, u_r), d_hat.png and weights.png.
+pub fn draw_figures(dir: &Path, name: &str, c: &Columns, weights: &Weights) -> Result<()> {
+    let t = &c.t;
     afc_plot::draw_panels(
         &dir.join("response.png"),
         1000,
@@ -184,8 +221,8 @@ fn draw(dir: &Path, cfg: &Config, rec: &Recording) -> Result<()> {
             format!("{name}: tracking response"),
             "y, yd",
             vec![
-                Series { label: "y (response)", x: &t, y: &y, color: COLORS[0] },
-                Series { label: "yd (desired)", x: &t, y: &yd, color: COLORS[1] },
+                Series { label: "y (response)", x: t, y: &c.y, color: COLORS[0] },
+                Series { label: "yd (desired)", x: t, y: &c.yd, color: COLORS[1] },
             ],
             false,
         )],
@@ -198,7 +235,7 @@ fn draw(dir: &Path, cfg: &Config, rec: &Recording) -> Result<()> {
         &[panel(
             format!("{name}: tracking error e = y - yd"),
             "e",
-            vec![Series { label: "e", x: &t, y: &e, color: COLORS[0] }],
+            vec![Series { label: "e", x: t, y: &c.e, color: COLORS[0] }],
             true,
         )],
     )?;
@@ -211,19 +248,19 @@ fn draw(dir: &Path, cfg: &Config, rec: &Recording) -> Result<()> {
             panel(
                 format!("{name}: control input u = u_FCMAC + u_r"),
                 "u",
-                vec![Series { label: "u", x: &t, y: &u, color: COLORS[0] }],
+                vec![Series { label: "u", x: t, y: &c.u, color: COLORS[0] }],
                 true,
             ),
             panel(
                 "u_FCMAC".into(),
                 "u_FCMAC",
-                vec![Series { label: "u_FCMAC", x: &t, y: &uf, color: COLORS[2] }],
+                vec![Series { label: "u_FCMAC", x: t, y: &c.u_fcmac, color: COLORS[2] }],
                 true,
             ),
             panel(
                 "u_r (compensation)".into(),
                 "u_r",
-                vec![Series { label: "u_r", x: &t, y: &ur, color: COLORS[3] }],
+                vec![Series { label: "u_r", x: t, y: &c.u_r, color: COLORS[3] }],
                 true,
             ),
         ],
@@ -236,22 +273,43 @@ fn draw(dir: &Path, cfg: &Config, rec: &Recording) -> Result<()> {
         &[panel(
             format!("{name}: approximation error bound D_hat"),
             "D_hat",
-            vec![Series { label: "D_hat", x: &t, y: &dh, color: COLORS[4] }],
+            vec![Series { label: "D_hat", x: t, y: &c.d_hat, color: COLORS[4] }],
             false,
         )],
     )?;
-    let panels: Vec<Panel> = weights
-        .iter()
-        .enumerate()
-        .map(|(j, w)| {
-            panel(format!("w_hat {}", j + 1), "", vec![Series { label: "w", x: &t, y: w, color: COLORS[0] }], true)
-        })
-        .collect();
-    afc_plot::draw_panels(&dir.join("weights.png"), 1200, 800, 4, &panels)?;
+    match weights {
+        Weights::Each(weights) => {
+            let panels: Vec<Panel> = weights
+                .iter()
+                .enumerate()
+                .map(|(j, w)| {
+                    panel(
+                        format!("w_hat {}", j + 1),
+                        "",
+                        vec![Series { label: "w", x: t, y: w, color: COLORS[0] }],
+                        true,
+                    )
+                })
+                .collect();
+            afc_plot::draw_panels(&dir.join("weights.png"), 1200, 800, 4, &panels)?;
+        }
+        Weights::Norm(norm) => afc_plot::draw_panels(
+            &dir.join("weights.png"),
+            1000,
+            450,
+            1,
+            &[panel(
+                format!("{name}: FCMAC weights, |w_hat| (the log keeps the norm, not each weight)"),
+                "|w_hat|",
+                vec![Series { label: "|w_hat|", x: t, y: norm, color: COLORS[0] }],
+                false,
+            )],
+        )?,
+    }
     Ok(())
 }
 
-fn panel<'a>(title: String, y_label: &'a str, series: Vec<Series<'a>>, zero_line: bool) -> Panel<'a> {
+pub fn panel<'a>(title: String, y_label: &'a str, series: Vec<Series<'a>>, zero_line: bool) -> Panel<'a> {
     Panel { title, x_label: "time, s", y_label, series, zero_line }
 }
 

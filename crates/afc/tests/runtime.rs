@@ -665,3 +665,35 @@ fn progress_is_shown_on_a_terminal_and_nowhere_else() {
         assert!(shm_left(d).is_empty(), "{:?}", shm_left(d));
     }
 }
+
+#[test]
+fn afc_plot_draws_a_runs_figures_into_its_directory() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "plot", "");
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "2"]));
+    assert!(run.commands_applied > 0);
+    let res = afc().arg("plot").arg(&out).output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    for f in [
+        "response.png",
+        "error.png",
+        "control.png",
+        "d_hat.png",
+        "weights.png",
+        "misses.png",
+        "latency-wakeup.png",
+        "latency-end-to-end.png",
+    ] {
+        let p = out.join(f);
+        let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{f} is not a PNG");
+        // Something drawn, not an empty or cut file.
+        assert!(bytes.len() > 20_000, "{f}: {} bytes", bytes.len());
+    }
+    // Not a run directory: a clear error, no figures.
+    let empty = out.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let res = afc().arg("plot").arg(&empty).output().unwrap();
+    assert!(!res.status.success());
+    assert!(String::from_utf8_lossy(&res.stderr).contains("not a run directory"));
+}

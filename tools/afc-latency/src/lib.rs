@@ -527,30 +527,33 @@ fn report(files: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// Logarithmic bins (in us) of the floor's and the pipeline's wake-up and end-to-end latency.
+/// The end-to-end histogram (or the wake-up one, if there is none) with the deadline marked.
 fn draw_histogram(path: &Path, hists: &[(String, Histogram<u64>)], name: &str, deadline: f64) -> Result<()> {
     let get = |t: &str| hists.iter().find(|(n, _)| n == t).map(|(_, h)| h);
     let Some(e2e) = get("end_to_end").or(get("wakeup")) else { bail!("no end_to_end histogram") };
-    // Linear bins of 1/200 of the range up to the maximum (LinuxCNC's latency-histogram style),
-    // counts drawn on a log scale.
-    let max_us = e2e.max() as f64 / 1000.0;
+    draw_latency_histogram(
+        path,
+        e2e,
+        &format!("{name}: end-to-end latency (cycle due to command received)"),
+        Some((deadline * 1e6, "deadline")),
+    )
+}
+
+/// Draws a latency histogram (values in ns) as a PNG: linear bins of 1/200 of the range up to
+/// the maximum (LinuxCNC's latency-histogram style), counts on a log scale, an optional marker
+/// in us. `afc latency audit` and `afc plot` draw theirs with it.
+pub fn draw_latency_histogram(path: &Path, h: &Histogram<u64>, title: &str, marker: Option<(f64, &str)>) -> Result<()> {
+    let max_us = h.max() as f64 / 1000.0;
     let width = (max_us / 200.0).max(0.5);
     let mut bins = Vec::new();
     let mut lo = 0.0;
     while lo <= max_us {
         let hi = lo + width;
-        let c = e2e.count_between((lo * 1000.0) as u64, (hi * 1000.0) as u64 - 1);
+        let c = h.count_between((lo * 1000.0) as u64, (hi * 1000.0) as u64 - 1);
         bins.push((lo, hi, c));
         lo = hi;
     }
-    afc_plot::draw_log_histogram(
-        path,
-        &format!("{name}: end-to-end latency (cycle due to command received)"),
-        "latency, us",
-        &bins,
-        Some((deadline * 1e6, "deadline")),
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))
+    afc_plot::draw_log_histogram(path, title, "latency, us", &bins, marker).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 fn builtin_load(seconds: f64) {
