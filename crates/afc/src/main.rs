@@ -92,6 +92,9 @@ enum Command {
     Controller(runtime::controller::ControllerArgs),
     /// The logger process: writes every service to an MCAP file (and optionally CSV).
     Logger(runtime::logger::LoggerArgs),
+    /// Serve a deployment's topics live over the Foxglove WebSocket protocol (Foxglove,
+    /// PlotJuggler): the MCAP log's channels and schemas, and latency and miss counters.
+    Monitor(runtime::monitor::MonitorArgs),
     /// The CAN drive: `afc can inspect EDS` prints what the boot writes to a drive of that data
     /// sheet, in order, and every warning and refusal (no bus); `afc can pulse-check CONFIG`
     /// proves the loop's sign with a short torque pulse before the first enabled run.
@@ -142,6 +145,7 @@ fn main() -> ExitCode {
         Command::Hal(a) => runtime::hal::run(a),
         Command::Controller(a) => runtime::controller::run(a),
         Command::Logger(a) => runtime::logger::run(a),
+        Command::Monitor(a) => runtime::monitor::run(a),
         Command::Vdrive(a) => runtime::vdrive::run(a),
         Command::Can(a) => match can::run(a) {
             Ok(code) => return code,

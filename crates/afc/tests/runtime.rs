@@ -697,3 +697,113 @@ fn afc_plot_draws_a_runs_figures_into_its_directory() {
     assert!(!res.status.success());
     assert!(String::from_utf8_lossy(&res.stderr).contains("not a run directory"));
 }
+
+/// `node_modules` of the pinned npm packages (tools/node/package.json; tools/test installs them
+/// into target/node): `AFC_NODE_MODULES`, else target/node/node_modules. Fails, saying how to get
+/// them, where they are not installed.
+fn node_modules() -> PathBuf {
+    let dir = std::env::var_os("AFC_NODE_MODULES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("target/node/node_modules"));
+    assert!(
+        dir.join("@foxglove/ws-protocol").is_dir() && dir.join("ws").is_dir(),
+        "{}: no @foxglove/ws-protocol and ws here: tools/test installs the pinned packages of \
+         tools/node/package.json (npm ci in target/node), or point AFC_NODE_MODULES at them",
+        dir.display()
+    );
+    dir
+}
+
+#[test]
+fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
+    let _g = serial();
+    let modules = node_modules();
+    let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "monitor", "");
+    // The monitor first, so that it subscribes before the HAL's loop; any free port.
+    let mut monitor = afc()
+        .arg("monitor")
+        .arg(&cfg)
+        .args(["--bind", "127.0.0.1:0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(monitor.stdout.take().unwrap()));
+    let first = lines.next().expect("the monitor says where it serves").unwrap();
+    let url =
+        first.split_whitespace().find(|w| w.starts_with("ws://")).unwrap_or_else(|| panic!("{first}")).to_string();
+    let run = spawn_run(&cfg, &out, &["--duration", "5"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1000));
+    // During the run: @foxglove/ws-protocol's client subscribes to every channel for 2 s.
+    let client = Command::new("node")
+        .arg(root().join("tools/foxglove-client"))
+        .args([&url, "2"])
+        .env("NODE_PATH", &modules)
+        .output()
+        .unwrap_or_else(|e| panic!("node (Debian's nodejs) runs tools/foxglove-client: {e}"));
+    assert!(client.status.success(), "{}", String::from_utf8_lossy(&client.stderr));
+    let summary = finish(run);
+    signal(monitor.id() as i32, libc::SIGTERM);
+    let last: Vec<String> = lines.map_while(Result::ok).collect();
+    assert!(monitor.wait().unwrap().success(), "{last:?}");
+    let messages: Vec<Value> =
+        String::from_utf8_lossy(&client.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    // The log's channels, with the log's schemas.
+    let adv = messages[0]["advertise"].as_array().expect("advertise first");
+    let schema = |topic: &str| -> (String, Vec<u8>) {
+        let c = adv.iter().find(|c| c["topic"] == topic).unwrap_or_else(|| panic!("{topic} not advertised"));
+        assert_eq!((c["encoding"].as_str(), c["schemaEncoding"].as_str()), (Some("protobuf"), Some("protobuf")));
+        let b = base64_decode(c["schema"].as_str().unwrap());
+        (c["schemaName"].as_str().unwrap().to_string(), b)
+    };
+    assert_eq!(schema("/state"), ("afc.State".into(), afc_ipc::proto::file_descriptor_set::<afc_ipc::StateSample>()));
+    assert_eq!(
+        schema("/command"),
+        ("afc.Command".into(), afc_ipc::proto::file_descriptor_set::<afc_ipc::CommandSample>())
+    );
+    assert!(adv.iter().any(|c| c["topic"] == "/monitor"));
+    // Every live message is, byte for byte, the logged message of its topic with its seq.
+    let log = std::fs::read(summary.log_path.as_deref().unwrap()).unwrap();
+    let mut logged: std::collections::HashMap<(String, u64), Vec<u8>> = std::collections::HashMap::new();
+    for m in afc_mcap::read(&log).0 {
+        let seq = m.value().unwrap()["seq"].as_u64().unwrap();
+        logged.insert((m.topic().to_string(), seq), m.data.clone());
+    }
+    for topic in ["/state", "/command"] {
+        let live: Vec<(u64, Vec<u8>)> = messages
+            .iter()
+            .filter(|m| m["topic"] == topic)
+            .map(|m| {
+                let data = base64_decode(m["data"].as_str().unwrap());
+                let fields = match topic {
+                    "/state" => afc_ipc::proto::decode::<afc_ipc::StateSample>(&data),
+                    _ => afc_ipc::proto::decode::<afc_ipc::CommandSample>(&data),
+                };
+                let seq = match fields.unwrap().iter().find(|f| f.0 == "seq").map(|f| &f.1) {
+                    Some(afc_ipc::proto::Decoded::U(s)) => *s,
+                    other => panic!("{topic}: no seq: {other:?}"),
+                };
+                (seq, data)
+            })
+            .collect();
+        // 2 s at 1 kHz.
+        assert!(live.len() > 1000, "{topic}: {} messages", live.len());
+        for (seq, data) in &live {
+            let l =
+                logged.get(&(topic.to_string(), *seq)).unwrap_or_else(|| panic!("{topic} seq {seq} not in the log"));
+            assert_eq!(l, data, "{topic} seq {seq}: the live message differs from the logged one");
+        }
+    }
+    assert!(messages.iter().any(|m| m["topic"] == "/monitor"), "no counters");
+    let stopped = last.iter().find(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{last:?}"));
+    assert!(stopped.contains("\"lost\":{\"command\":0,\"hal_status\":0,\"state\":0}"), "{stopped}");
+    // Subscribed before the HAL's loop: no allocation in it; and the last node out cleaned up.
+    assert_eq!(summary.rt_allocations, 0);
+    assert!(shm_left(&deployment).is_empty(), "{:?}", shm_left(&deployment));
+}
+
+fn base64_decode(s: &str) -> Vec<u8> {
+    use base64::Engine as _;
+    base64::engine::general_purpose::STANDARD.decode(s).unwrap()
+}

@@ -33,7 +33,7 @@ pub struct LoggerArgs {
 }
 
 /// Counts a topic's samples and the gaps in its sequence.
-fn count(t: &mut TopicCount, seq: u64) {
+pub(super) fn count(t: &mut TopicCount, seq: u64) {
     match t.last {
         // A smaller number is a new publisher (a restarted controller): no loss.
         Some(last) if seq > last + 1 => t.lost += seq - last - 1,

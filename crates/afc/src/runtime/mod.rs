@@ -8,6 +8,7 @@ pub mod controller;
 pub mod hal;
 pub mod identify;
 pub mod logger;
+pub mod monitor;
 pub mod policy;
 pub mod progress;
 pub mod run;

@@ -371,7 +371,9 @@ fn prepare(out: &Path, rt: &RuntimeConfig) -> Result<()> {
         }
     }
     afc_ipc::clean_dead_nodes(&rt.deployment)?;
-    let (alive, _) = afc_ipc::list_nodes(&rt.deployment)?;
+    // A monitor may wait for the run (and should: it then subscribes before the HAL's loop).
+    let (mut alive, _) = afc_ipc::list_nodes(&rt.deployment)?;
+    alive.retain(|n| n != "afc-monitor");
     if !alive.is_empty() {
         bail!(
             "deployment `{}` is already running (nodes {alive:?}); stop it or choose another deployment.name",

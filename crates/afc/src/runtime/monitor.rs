@@ -1,0 +1,395 @@
+//! `afc monitor CONFIG`: the deployment's topics, live, over the Foxglove WebSocket protocol
+//! (`foxglove.websocket.v1`), for Foxglove, PlotJuggler or any client of the protocol.
+//!
+//! It is a subscriber like the logger, outside the real-time path: safe overflow, so a slow
+//! monitor (or a slow client) loses samples, counted from the publication indexes, and never
+//! holds up a publisher. It advertises the MCAP log's channels with the same schemas (`/state`,
+//! `/command`, `/hal_status`, protobuf with their `FileDescriptorSet`s) and stamps each message
+//! with the log's time, and adds `/monitor` (JSON), four times a second: the HAL's misses, the
+//! worst wake-up and state-to-command latency since the last one, and the monitor's own losses.
+//!
+//! The server is a small one on the synchronous `tungstenite`: one thread per client, each fed
+//! through a bounded queue that drops (and counts) what a slow client cannot take. The protocol
+//! has no authentication, so it binds to a loopback address unless `--expose` says otherwise.
+
+use std::collections::HashMap;
+use std::io::ErrorKind;
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use afc_config::Config;
+use afc_ipc::fields::Described;
+use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
+use afc_report::TopicCount;
+use afc_rt::signals;
+use anyhow::{Context, Result, bail};
+use base64::Engine as _;
+use serde_json::json;
+use tungstenite::Message;
+use tungstenite::handshake::server::{ErrorResponse, Request, Response};
+
+use super::logger::count;
+
+/// The subprotocol of the Foxglove WebSocket protocol this server speaks.
+pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
+/// The channels, by id: the MCAP log's three, then the counters.
+const TOPICS: [&str; 4] = ["/state", "/command", "/hal_status", "/monitor"];
+const COUNTERS: u32 = 3;
+/// Messages a client may fall behind before it loses the newest ones.
+const CLIENT_QUEUE: usize = 8192;
+/// Samples per topic the monitor may fall behind the HAL before it loses the oldest.
+const BUFFER: usize = 4096;
+/// How often the counters are sent.
+const COUNTER_INTERVAL: Duration = Duration::from_millis(250);
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct MonitorArgs {
+    /// The configuration file (TOML): names the deployment.
+    pub config: PathBuf,
+    /// Address to serve on. A loopback address unless --expose.
+    #[arg(long, default_value = "127.0.0.1:8765")]
+    pub bind: SocketAddr,
+    /// Allow a non-loopback --bind. RISK: the protocol has no authentication and no encryption:
+    /// anyone who reaches the port reads the deployment's every sample.
+    #[arg(long)]
+    pub expose: bool,
+}
+
+/// One message for the clients: channel, log time (ns since the epoch), payload.
+type Frame = (u32, u64, Arc<Vec<u8>>);
+
+/// What the clients' threads count, shared with the main thread.
+#[derive(Debug, Default)]
+struct Shared {
+    clients: Mutex<Vec<SyncSender<Frame>>>,
+    /// Messages dropped because a client's queue was full.
+    client_dropped: AtomicU64,
+    connections: AtomicU64,
+}
+
+/// Refuses a bind address other than loopback without `--expose`.
+pub fn check_bind(addr: &SocketAddr, expose: bool) -> Result<()> {
+    if !addr.ip().is_loopback() && !expose {
+        bail!(
+            "--bind {addr} is not a loopback address: the Foxglove WebSocket protocol has no authentication, \
+             so anyone who can reach it reads every sample; pass --expose to accept that risk"
+        );
+    }
+    Ok(())
+}
+
+/// The `advertise` message: the log's channels with the log's schemas, and the counters.
+pub fn advertise() -> String {
+    let b64 = |b: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(b);
+    let proto = |id: u32, name: &str, schema: Vec<u8>| {
+        json!({"id": id, "topic": TOPICS[id as usize], "encoding": "protobuf", "schemaName": name,
+               "schema": b64(schema), "schemaEncoding": "protobuf"})
+    };
+    let counters = json!({"type": "object", "properties": {
+        "cycles": {"type": "integer"}, "misses_total": {"type": "integer"}, "faults": {"type": "integer"},
+        "wakeup_max_us": {"type": "number"}, "ipc_max_us": {"type": "number"},
+        "received": {"type": "object"}, "lost": {"type": "object"}, "client_dropped": {"type": "integer"}}});
+    json!({"op": "advertise", "channels": [
+        proto(0, StateSample::SCHEMA, afc_ipc::proto::file_descriptor_set::<StateSample>()),
+        proto(1, CommandSample::SCHEMA, afc_ipc::proto::file_descriptor_set::<CommandSample>()),
+        proto(2, HalStatus::SCHEMA, afc_ipc::proto::file_descriptor_set::<HalStatus>()),
+        {"id": COUNTERS, "topic": TOPICS[3], "encoding": "json", "schemaName": "afc.Monitor",
+         "schema": counters.to_string(), "schemaEncoding": "jsonschema"},
+    ]})
+    .to_string()
+}
+
+/// The binary `message data` frame: opcode 1, subscription id, timestamp, payload.
+pub fn message_frame(subscription: u32, t_ns: u64, data: &[u8]) -> Vec<u8> {
+    let mut b = Vec::with_capacity(13 + data.len());
+    b.push(1);
+    b.extend_from_slice(&subscription.to_le_bytes());
+    b.extend_from_slice(&t_ns.to_le_bytes());
+    b.extend_from_slice(data);
+    b
+}
+
+/// A client's requests: subscription id -> channel id, and the reverse.
+#[derive(Debug, Default)]
+struct Subscriptions(HashMap<u32, u32>);
+
+impl Subscriptions {
+    /// Applies a `subscribe` or `unsubscribe` text message; others are ignored.
+    fn apply(&mut self, text: &str) {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(text) else { return };
+        match v["op"].as_str() {
+            Some("subscribe") => {
+                for s in v["subscriptions"].as_array().into_iter().flatten() {
+                    if let (Some(id), Some(ch)) = (s["id"].as_u64(), s["channelId"].as_u64())
+                        && (ch as usize) < TOPICS.len()
+                    {
+                        self.0.insert(id as u32, ch as u32);
+                    }
+                }
+            }
+            Some("unsubscribe") => {
+                for id in v["subscriptionIds"].as_array().into_iter().flatten().filter_map(|i| i.as_u64()) {
+                    self.0.remove(&(id as u32));
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Accepts the WebSocket handshake offering our subprotocol, and answers with it.
+fn handshake(stream: TcpStream) -> Result<tungstenite::WebSocket<TcpStream>> {
+    let choose = |req: &Request, mut resp: Response| -> Result<Response, ErrorResponse> {
+        let offered = req.headers().get_all("sec-websocket-protocol");
+        let ours =
+            offered.iter().filter_map(|h| h.to_str().ok()).flat_map(|h| h.split(',')).any(|p| p.trim() == SUBPROTOCOL);
+        if !ours {
+            let mut e = ErrorResponse::new(Some(format!("subprotocol {SUBPROTOCOL} required")));
+            *e.status_mut() = tungstenite::http::StatusCode::BAD_REQUEST;
+            return Err(e);
+        }
+        resp.headers_mut().insert("sec-websocket-protocol", SUBPROTOCOL.parse().expect("a valid header value"));
+        Ok(resp)
+    };
+    tungstenite::accept_hdr(stream, choose).map_err(|e| anyhow::anyhow!("WebSocket handshake: {e}"))
+}
+
+/// One client: the handshake, serverInfo and advertise, then its subscriptions served from its
+/// queue until it closes or the monitor stops.
+fn serve_client(stream: TcpStream, frames: Receiver<Frame>, name: String) -> Result<()> {
+    stream.set_nodelay(true)?;
+    let mut ws = handshake(stream)?;
+    ws.get_ref().set_read_timeout(Some(Duration::from_millis(5)))?;
+    let info = json!({"op": "serverInfo", "name": name, "capabilities": [], "supportedEncodings": [],
+                      "metadata": {}, "sessionId": format!("{}", std::process::id())});
+    ws.send(Message::text(info.to_string()))?;
+    ws.send(Message::text(advertise()))?;
+    let mut subs = Subscriptions::default();
+    while !signals::stop_requested() {
+        match ws.read() {
+            Ok(Message::Text(t)) => subs.apply(t.as_str()),
+            Ok(Message::Close(_)) => return Ok(()),
+            Ok(_) => {}
+            Err(tungstenite::Error::Io(e)) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {}
+            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => return Ok(()),
+            Err(e) => return Err(e.into()),
+        }
+        let mut wrote = false;
+        while let Ok((ch, t, data)) = frames.try_recv() {
+            for (&sub, _) in subs.0.iter().filter(|(_, c)| **c == ch) {
+                ws.write(Message::binary(message_frame(sub, t, &data)))?;
+                wrote = true;
+            }
+        }
+        if wrote {
+            ws.flush()?;
+        }
+    }
+    let _ = ws.close(None);
+    let _ = ws.flush();
+    Ok(())
+}
+
+/// Accepts clients until the monitor stops, each on a thread of its own.
+fn accept(listener: TcpListener, shared: Arc<Shared>, name: String) {
+    let _ = listener.set_nonblocking(true);
+    while !signals::stop_requested() {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                let _ = stream.set_nonblocking(false);
+                let (tx, rx) = sync_channel(CLIENT_QUEUE);
+                shared.clients.lock().unwrap_or_else(|p| p.into_inner()).push(tx);
+                shared.connections.fetch_add(1, Ordering::Relaxed);
+                let name = name.clone();
+                std::thread::spawn(move || {
+                    if let Err(e) = serve_client(stream, rx, name) {
+                        eprintln!("afc monitor: client {peer}: {e:#}");
+                    }
+                });
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => eprintln!("afc monitor: accept: {e}"),
+        }
+    }
+}
+
+/// Hands a message to every client; a full queue drops it for that client (counted), a closed
+/// one is forgotten.
+fn broadcast(shared: &Shared, frame: Frame) {
+    let mut clients = shared.clients.lock().unwrap_or_else(|p| p.into_inner());
+    clients.retain(|c| match c.try_send(frame.clone()) {
+        Ok(()) => true,
+        Err(TrySendError::Full(_)) => {
+            shared.client_dropped.fetch_add(1, Ordering::Relaxed);
+            true
+        }
+        Err(TrySendError::Disconnected(_)) => false,
+    });
+}
+
+/// The counters since the last `/monitor` message.
+#[derive(Debug, Default)]
+struct Window {
+    wakeup_max_ns: u64,
+    ipc_max_ns: u64,
+    last: Option<HalStatus>,
+}
+
+type Sub<T> = afc_ipc::iceoryx2::port::subscriber::Subscriber<afc_ipc::iceoryx2::service::ipc::Service, T, ()>;
+
+/// Drains one topic: counts, encodes and broadcasts each sample; whether there was any.
+fn drain<T: afc_ipc::Payload>(
+    sub: &Sub<T>,
+    channel: u32,
+    counts: &mut TopicCount,
+    time: impl Fn(&T) -> u64,
+    index: impl Fn(&T) -> u64,
+    shared: &Shared,
+    mut each: impl FnMut(&T),
+) -> bool {
+    let mut any = false;
+    while let Ok(Some(s)) = sub.receive() {
+        let v: T = *s;
+        any = true;
+        count(counts, index(&v));
+        each(&v);
+        let mut data = Vec::with_capacity(128);
+        afc_ipc::proto::encode(&v, &mut data);
+        broadcast(shared, (channel, time(&v), Arc::new(data)));
+    }
+    any
+}
+
+pub fn run(args: MonitorArgs) -> Result<()> {
+    check_bind(&args.bind, args.expose)?;
+    signals::install();
+    let cfg = Config::load(&args.config)?;
+    let rt = &cfg.runtime;
+    let node = afc_ipc::node(&rt.deployment, "monitor")?;
+    let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
+    let buffer = BUFFER.min(rt.logger_buffer);
+    let state = services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?;
+    let command = services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?;
+    let status = services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?;
+    let listener = TcpListener::bind(args.bind).with_context(|| format!("binding {}", args.bind))?;
+    let bound = listener.local_addr()?;
+    let shared = Arc::new(Shared::default());
+    let name = format!("afc monitor {}", rt.deployment);
+    let acceptor = {
+        let shared = shared.clone();
+        std::thread::spawn(move || accept(listener, shared, name))
+    };
+    println!("afc monitor: deployment {} on ws://{bound} ({SUBPROTOCOL})", rt.deployment);
+    let _ = std::io::Write::flush(&mut std::io::stdout());
+    // The log's time base: wall-clock ns, from the samples' CLOCK_MONOTONIC.
+    let offset = {
+        let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        (wall.as_nanos() as u64).saturating_sub(afc_rt::clock::now_ns())
+    };
+    let mut counts = [TopicCount::default(), TopicCount::default(), TopicCount::default()];
+    let mut window = Window::default();
+    let mut times: HashMap<u64, u64> = HashMap::new();
+    let mut next_counters = Instant::now() + COUNTER_INTERVAL;
+    while !signals::stop_requested() {
+        let [cs, cc, ch] = &mut counts;
+        let mut any = drain(
+            &state,
+            0,
+            cs,
+            |s| offset + s.t_mono_ns,
+            |s| s.index,
+            &shared,
+            |s| {
+                // A status is stamped with its cycle's state's time, as in the log.
+                if times.len() > 4096 {
+                    times.clear();
+                }
+                times.insert(s.seq, offset + s.t_mono_ns);
+            },
+        );
+        any |= drain(&command, 1, cc, |c| offset + c.t_mono_ns, |c| c.index, &shared, |_| {});
+        let now_wall = offset + afc_rt::clock::now_ns();
+        any |= drain(
+            &status,
+            2,
+            ch,
+            |s| times.get(&s.seq).copied().unwrap_or(now_wall),
+            |s| s.index,
+            &shared,
+            |s| {
+                window.wakeup_max_ns = window.wakeup_max_ns.max(s.wakeup_ns);
+                window.ipc_max_ns = window.ipc_max_ns.max(s.ipc_ns);
+                window.last = Some(*s);
+            },
+        );
+        if Instant::now() >= next_counters {
+            next_counters += COUNTER_INTERVAL;
+            let doc = counters(&window, &counts, shared.client_dropped.load(Ordering::Relaxed));
+            broadcast(&shared, (COUNTERS, now_wall, Arc::new(doc.into_bytes())));
+            window = Window { last: window.last, ..Window::default() };
+        }
+        if !any {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    let _ = acceptor.join();
+    let doc = counters(&window, &counts, shared.client_dropped.load(Ordering::Relaxed));
+    println!("afc monitor: stopped after {} connections: {doc}", shared.connections.load(Ordering::Relaxed));
+    drop((state, command, status, services, node));
+    let _ = afc_ipc::remove_deployment_domain(&rt.deployment);
+    Ok(())
+}
+
+/// The `/monitor` message.
+fn counters(w: &Window, counts: &[TopicCount; 3], client_dropped: u64) -> String {
+    let s = w.last.unwrap_or_default();
+    let per_topic = |f: fn(&TopicCount) -> u64| json!({"state": f(&counts[0]), "command": f(&counts[1]), "hal_status": f(&counts[2])});
+    json!({
+        "cycles": w.last.map_or(0, |s| s.seq + 1),
+        "misses_total": s.misses_total,
+        "faults": s.faults,
+        "wakeup_max_us": w.wakeup_max_ns as f64 / 1e3,
+        "ipc_max_us": w.ipc_max_ns as f64 / 1e3,
+        "received": per_topic(|c| c.logged),
+        "lost": per_topic(|c| c.lost),
+        "client_dropped": client_dropped,
+    })
+    .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_loopback_without_expose() {
+        assert!(check_bind(&"127.0.0.1:8765".parse().unwrap(), false).is_ok());
+        assert!(check_bind(&"[::1]:8765".parse().unwrap(), false).is_ok());
+        let err = check_bind(&"0.0.0.0:8765".parse().unwrap(), false).unwrap_err().to_string();
+        assert!(err.contains("no authentication") && err.contains("--expose"), "{err}");
+        assert!(check_bind(&"0.0.0.0:8765".parse().unwrap(), true).is_ok());
+    }
+
+    #[test]
+    fn frames_and_subscriptions_follow_the_protocol() {
+        let f = message_frame(7, 0x0102_0304_0506_0708, b"xy");
+        assert_eq!(f[0], 1);
+        assert_eq!(u32::from_le_bytes(f[1..5].try_into().unwrap()), 7);
+        assert_eq!(u64::from_le_bytes(f[5..13].try_into().unwrap()), 0x0102_0304_0506_0708);
+        assert_eq!(&f[13..], b"xy");
+        let mut s = Subscriptions::default();
+        s.apply(r#"{"op":"subscribe","subscriptions":[{"id":0,"channelId":1},{"id":1,"channelId":9}]}"#);
+        assert_eq!(s.0.get(&0), Some(&1));
+        assert!(!s.0.contains_key(&1), "a channel that does not exist");
+        s.apply(r#"{"op":"unsubscribe","subscriptionIds":[0]}"#);
+        assert!(s.0.is_empty());
+        let adv: serde_json::Value = serde_json::from_str(&advertise()).unwrap();
+        let topics: Vec<&str> =
+            adv["channels"].as_array().unwrap().iter().map(|c| c["topic"].as_str().unwrap()).collect();
+        assert_eq!(topics, TOPICS);
+    }
+}
