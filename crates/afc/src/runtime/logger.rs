@@ -201,14 +201,18 @@ fn realtime_offset_ns() -> u64 {
 /// putting the three records of a cycle side by side on a time axis, it makes the status's log
 /// time a copy of the state's, which compresses to almost nothing; the time of receipt was a few
 /// random bytes a message.
-struct CycleTimes([(u64, u64); 1024]);
+pub(super) struct CycleTimes([(u64, u64); 1024]);
 
 impl CycleTimes {
-    fn put(&mut self, seq: u64, t: u64) {
+    pub(super) fn new() -> CycleTimes {
+        CycleTimes([(u64::MAX, 0); 1024])
+    }
+
+    pub(super) fn put(&mut self, seq: u64, t: u64) {
         self.0[seq as usize % 1024] = (seq, t);
     }
 
-    fn get(&self, seq: u64) -> Option<u64> {
+    pub(super) fn get(&self, seq: u64) -> Option<u64> {
         let (s, t) = self.0[seq as usize % 1024];
         (s == seq).then_some(t)
     }
@@ -319,7 +323,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
 
     let offset = realtime_offset_ns();
     let mut buf = String::with_capacity(1024);
-    let mut times = CycleTimes([(u64::MAX, 0); 1024]);
+    let mut times = CycleTimes::new();
     ready("logger");
     super::sd_notify("READY=1");
     let mut idle_after_stop = 0;

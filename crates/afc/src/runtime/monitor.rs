@@ -32,7 +32,7 @@ use serde_json::json;
 use tungstenite::Message;
 use tungstenite::handshake::server::{ErrorResponse, Request, Response};
 
-use super::logger::count;
+use super::logger::{CycleTimes, count};
 
 /// The subprotocol of the Foxglove WebSocket protocol this server speaks.
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
@@ -292,7 +292,7 @@ pub fn run(args: MonitorArgs) -> Result<()> {
     };
     let mut counts = [TopicCount::default(), TopicCount::default(), TopicCount::default()];
     let mut window = Window::default();
-    let mut times: HashMap<u64, u64> = HashMap::new();
+    let mut times = CycleTimes::new();
     let mut next_counters = Instant::now() + COUNTER_INTERVAL;
     while !signals::stop_requested() {
         let [cs, cc, ch] = &mut counts;
@@ -305,10 +305,7 @@ pub fn run(args: MonitorArgs) -> Result<()> {
             &shared,
             |s| {
                 // A status is stamped with its cycle's state's time, as in the log.
-                if times.len() > 4096 {
-                    times.clear();
-                }
-                times.insert(s.seq, offset + s.t_mono_ns);
+                times.put(s.seq, offset + s.t_mono_ns);
             },
         );
         any |= drain(&command, 1, cc, |c| offset + c.t_mono_ns, |c| c.index, &shared, |_| {});
@@ -317,7 +314,7 @@ pub fn run(args: MonitorArgs) -> Result<()> {
             &status,
             2,
             ch,
-            |s| times.get(&s.seq).copied().unwrap_or(now_wall),
+            |s| times.get(s.seq).unwrap_or(now_wall),
             |s| s.index,
             &shared,
             |s| {
