@@ -175,6 +175,9 @@ pub struct RuntimeConfig {
     pub logger_buffer: usize,
     pub hal_priority: Option<u8>,
     pub controller_priority: Option<u8>,
+    /// The logger's SCHED_FIFO priority: below the loops, above every best-effort process, so
+    /// that what else the machine runs cannot starve it into losing samples.
+    pub logger_priority: Option<u8>,
     pub hal_cpu: Option<usize>,
     pub controller_cpu: Option<usize>,
     pub lock_memory: bool,
@@ -892,9 +895,11 @@ fn validate_runtime(
         return Err(err("ipc.logger_buffer", format!("must be in 16..=1048576 samples, got {}", i.logger_buffer)));
     }
     let rt = &file.realtime;
-    for (key, p) in
-        [("realtime.hal_priority", rt.hal_priority), ("realtime.controller_priority", rt.controller_priority)]
-    {
+    for (key, p) in [
+        ("realtime.hal_priority", rt.hal_priority),
+        ("realtime.controller_priority", rt.controller_priority),
+        ("realtime.logger_priority", rt.logger_priority),
+    ] {
         if let Some(p) = p
             && !(1..=99).contains(&p)
         {
@@ -961,6 +966,7 @@ fn validate_runtime(
         logger_buffer: i.logger_buffer,
         hal_priority: rt.hal_priority,
         controller_priority: rt.controller_priority,
+        logger_priority: rt.logger_priority,
         hal_cpu: rt.hal_cpu,
         controller_cpu: rt.controller_cpu,
         lock_memory: rt.lock_memory,

@@ -347,6 +347,7 @@ impl Default for Ipc {
 pub struct Realtime {
     pub hal_priority: Option<u8>,
     pub controller_priority: Option<u8>,
+    pub logger_priority: Option<u8>,
     pub hal_cpu: Option<usize>,
     pub controller_cpu: Option<usize>,
     pub lock_memory: bool,
@@ -357,6 +358,7 @@ impl Default for Realtime {
         Realtime {
             hal_priority: Some(80),
             controller_priority: Some(79),
+            logger_priority: Some(1),
             hal_cpu: None,
             controller_cpu: None,
             lock_memory: true,

@@ -228,6 +228,11 @@ pub struct LoggerReport {
     /// CPU time (user + system, every thread) of the logger process from its start to its
     /// report, s: its cost per sample is this over `samples_logged`.
     pub cpu_s: f64,
+    /// The scheduling the logger ran under (`realtime.logger_priority`), as the HAL's.
+    #[serde(default)]
+    pub sched_policy: String,
+    #[serde(default)]
+    pub sched_priority: i32,
     pub state: TopicCount,
     pub command: TopicCount,
     pub hal_status: TopicCount,

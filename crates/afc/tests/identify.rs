@@ -172,6 +172,11 @@ fn a_drawn_servo_is_identified_through_the_processes_within_5_percent() {
     assert_eq!(tape.len() as u64, s.experiment.cycles);
     let applied = logged_applied(s.files.log.as_deref().expect("a log"));
     assert_eq!(applied.len(), tape.len(), "the logger got every status in lockstep");
+    // It could because nothing best-effort can starve it (a nice-0 load beside a test at nice
+    // 10 did, with the logger SCHED_OTHER: it lost 16 466 samples of this run).
+    let logger: afc_report::LoggerReport = afc_report::read(&out.join("logger-report-afc.json")).unwrap();
+    assert_eq!((logger.sched_policy.as_str(), logger.sched_priority), ("SCHED_FIFO", 1));
+    assert_eq!(logger.samples_lost, 0);
     for (seq, u) in applied {
         assert_eq!(tape[seq as usize].applied_u.to_bits(), u.to_bits(), "cycle {seq}");
     }

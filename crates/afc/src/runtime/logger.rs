@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use afc_config::Config;
 use afc_ipc::fields::{self, Described};
+use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
 use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
 use afc_report::{LoggerReport, TopicCount};
 use afc_rt::signals;
@@ -32,11 +33,14 @@ pub struct LoggerArgs {
     pub file: Option<String>,
 }
 
-/// Counts a topic's samples and the gaps in its sequence.
-pub(super) fn count(t: &mut TopicCount, seq: u64) {
+/// Counts a topic's samples and the gaps in its sequence. `from_zero`: the topic had no
+/// publisher when this subscriber connected, so its first sample should have been the
+/// publisher's first (index 0), and those before the first one received were lost too.
+pub(super) fn count(t: &mut TopicCount, seq: u64, from_zero: bool) {
     match t.last {
         // A smaller number is a new publisher (a restarted controller): no loss.
         Some(last) if seq > last + 1 => t.lost += seq - last - 1,
+        None if from_zero => t.lost += seq,
         _ => {}
     }
     t.first.get_or_insert(seq);
@@ -233,10 +237,12 @@ struct Topic<T: afc_ipc::Payload> {
     time: fn(&T, &CycleTimes) -> Option<u64>,
     /// Whether its times are its cycles' times (the state's).
     keeps_time: bool,
+    /// No publisher yet when it subscribed (see [`count`]).
+    from_zero: bool,
 }
 
 impl<T: afc_ipc::Payload> Topic<T> {
-    /// Writes everything queued; whether there was anything.
+    /// Writes up to `batch` queued samples; whether there was any.
     fn drain(
         &mut self,
         mcap: &mut Option<LogFiles>,
@@ -246,10 +252,11 @@ impl<T: afc_ipc::Payload> Topic<T> {
         buf: &mut String,
     ) -> Result<bool> {
         let mut any = false;
-        while let Ok(Some(sample)) = self.sub.receive() {
+        for _ in 0..BATCH {
+            let Ok(Some(sample)) = self.sub.receive() else { break };
             let v: T = *sample;
             any = true;
-            count(&mut self.count, (self.index)(&v));
+            count(&mut self.count, (self.index)(&v), self.from_zero);
             let seq = (self.seq)(&v);
             let t = (self.time)(&v, times).unwrap_or_else(afc_rt::clock::now_ns);
             if self.keeps_time {
@@ -267,6 +274,11 @@ impl<T: afc_ipc::Payload> Topic<T> {
         Ok(any)
     }
 }
+
+/// Samples taken from one topic before the next topic's turn. The topics are drained in turns,
+/// so that a logger behind the loop (as in lockstep, where the loop runs as fast as it can)
+/// falls behind on all of them alike instead of staying on one while the others overflow.
+pub(super) const BATCH: usize = 64;
 
 pub fn run(args: LoggerArgs) -> Result<()> {
     signals::install();
@@ -298,6 +310,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         seq: |s| s.seq,
         time: |s, _| Some(s.t_mono_ns),
         keeps_time: true,
+        from_zero: services.state.dynamic_config().number_of_publishers() == 0,
     };
     let mut command = Topic::<CommandSample> {
         sub: services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
@@ -308,6 +321,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         seq: |c| c.seq,
         time: |c, _| Some(c.t_mono_ns),
         keeps_time: false,
+        from_zero: services.command.dynamic_config().number_of_publishers() == 0,
     };
     let mut status = Topic::<HalStatus> {
         sub: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
@@ -318,8 +332,16 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         seq: |s| s.seq,
         time: |s, times| times.get(s.seq),
         keeps_time: false,
+        from_zero: services.status.dynamic_config().number_of_publishers() == 0,
     };
     let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt)?) } else { None };
+    // Above every best-effort process, below the loops: whatever else runs on the machine (a
+    // build, a VM) cannot starve the logger into losing samples.
+    super::realtime_setup(
+        "logger",
+        &afc_rt::setup::RtRequest { fifo_priority: rt.logger_priority, cpu: None, lock_memory: false },
+    );
+    let (sched_policy, sched_priority) = afc_rt::setup::current_policy();
 
     let offset = realtime_offset_ns();
     let mut buf = String::with_capacity(1024);
@@ -362,10 +384,37 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         samples_logged: logged,
         samples_lost: st.lost + cm.lost + hs.lost,
         cpu_s: afc_rt::clock::process_cpu_ns() as f64 * 1e-9,
+        sched_policy,
+        sched_priority,
         state: st,
         command: cm,
         hal_status: hs,
     };
     write_report(dir, &format!("logger-report-{stem}.json"), &report)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn losses_are_the_gaps_and_what_came_before_the_first_of_a_new_publisher() {
+        let mut t = TopicCount::default();
+        for i in [0, 1, 2, 5, 6] {
+            count(&mut t, i, true);
+        }
+        assert_eq!((t.logged, t.lost, t.first, t.last), (5, 2, Some(0), Some(6)));
+        // A restarted publisher starts again at 0: no loss.
+        count(&mut t, 0, true);
+        assert_eq!((t.logged, t.lost), (6, 2));
+        // The first sample received is the publisher's 8234th: 8233 were lost before it ...
+        let mut late = TopicCount::default();
+        count(&mut late, 8233, true);
+        assert_eq!((late.logged, late.lost, late.first), (1, 8233, Some(8233)));
+        // ... unless the publisher was there before this subscriber (a restarted logger).
+        let mut joined = TopicCount::default();
+        count(&mut joined, 8233, false);
+        assert_eq!((joined.logged, joined.lost), (1, 0));
+    }
 }

@@ -23,6 +23,7 @@ use std::time::{Duration, Instant};
 
 use afc_config::Config;
 use afc_ipc::fields::Described;
+use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
 use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
 use afc_report::TopicCount;
 use afc_rt::signals;
@@ -32,7 +33,7 @@ use serde_json::json;
 use tungstenite::Message;
 use tungstenite::handshake::server::{ErrorResponse, Request, Response};
 
-use super::logger::{CycleTimes, count};
+use super::logger::{BATCH, CycleTimes, count};
 
 /// The subprotocol of the Foxglove WebSocket protocol this server speaks.
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
@@ -241,9 +242,10 @@ struct Window {
 
 type Sub<T> = afc_ipc::iceoryx2::port::subscriber::Subscriber<afc_ipc::iceoryx2::service::ipc::Service, T, ()>;
 
-/// Drains one topic: counts, encodes and broadcasts each sample; whether there was any.
+/// Drains up to [`BATCH`] samples of one topic (the topics take turns, as in the logger): counts,
+/// encodes and broadcasts each; whether there was any.
 fn drain<T: afc_ipc::Payload>(
-    sub: &Sub<T>,
+    (sub, from_zero): &(Sub<T>, bool),
     channel: u32,
     counts: &mut TopicCount,
     time: impl Fn(&T) -> u64,
@@ -252,10 +254,11 @@ fn drain<T: afc_ipc::Payload>(
     mut each: impl FnMut(&T),
 ) -> bool {
     let mut any = false;
-    while let Ok(Some(s)) = sub.receive() {
+    for _ in 0..BATCH {
+        let Ok(Some(s)) = sub.receive() else { break };
         let v: T = *s;
         any = true;
-        count(counts, index(&v));
+        count(counts, index(&v), *from_zero);
         each(&v);
         let mut data = Vec::with_capacity(128);
         afc_ipc::proto::encode(&v, &mut data);
@@ -272,9 +275,19 @@ pub fn run(args: MonitorArgs) -> Result<()> {
     let node = afc_ipc::node(&rt.deployment, "monitor")?;
     let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
     let buffer = BUFFER.min(rt.logger_buffer);
-    let state = services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?;
-    let command = services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?;
-    let status = services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?;
+    // Each subscriber, and whether its topic had no publisher yet (so its first sample is index 0).
+    let state = (
+        services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
+        services.state.dynamic_config().number_of_publishers() == 0,
+    );
+    let command = (
+        services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
+        services.command.dynamic_config().number_of_publishers() == 0,
+    );
+    let status = (
+        services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
+        services.status.dynamic_config().number_of_publishers() == 0,
+    );
     let listener = TcpListener::bind(args.bind).with_context(|| format!("binding {}", args.bind))?;
     let bound = listener.local_addr()?;
     let shared = Arc::new(Shared::default());
