@@ -517,6 +517,37 @@ pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSett
     })
 }
 
+/// Samples a subscriber of the live services may fall behind the logger before it loses the oldest.
+pub const LIVE_BUFFER: usize = 4096;
+
+/// The live view's copies of the three topics, `afc/D/live/state`, `afc/D/live/command` and
+/// `afc/D/live/hal_status`: the logger republishes there every sample it takes, unchanged, and
+/// `afc monitor` and `afc run`'s progress line subscribe there instead of to the HAL's services.
+/// A subscriber of a HAL topic costs the HAL one more delivery per publish and, joining during a
+/// run, a connection made inside the HAL's next send (which allocates); one of these costs the
+/// logger instead, which is outside the real-time path. Safe overflow, no history, like the others.
+pub struct LiveServices {
+    pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
+    pub command: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
+    pub status: ps_factory::PortFactory<ipc::Service, HalStatus, ()>,
+}
+
+impl core::fmt::Debug for LiveServices {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("LiveServices")
+    }
+}
+
+/// Opens (or creates) the live services of a deployment ([`LiveServices`]).
+pub fn open_live_services(node: &Node<ipc::Service>, deployment: &str) -> Result<LiveServices, IpcError> {
+    let s = ServiceSettings { max_buffer: LIVE_BUFFER };
+    Ok(LiveServices {
+        state: pubsub(node, deployment, "live/state", s)?,
+        command: pubsub(node, deployment, "live/command", s)?,
+        status: pubsub(node, deployment, "live/hal_status", s)?,
+    })
+}
+
 /// Blocks until `listener` has an event or CLOCK_MONOTONIC reaches `deadline_ns` (microsecond
 /// precision: see [`afc_rt::clock::wait_readable_until`]); whether an event is pending. The events
 /// are left pending: read the data they announce first, then consume them with
@@ -724,5 +755,24 @@ mod tests {
             assert!(remove_deployment_domain(d).unwrap());
             assert_eq!(shm_files(d), Vec::<String>::new());
         }
+    }
+
+    #[test]
+    fn the_live_services_are_apart_from_the_hals() {
+        // A sample relayed on the live state is not seen on the HAL's state, nor the reverse,
+        // and a subscriber of the live state adds no subscriber to the HAL's.
+        let d = format!("ipc-test-live-{}", std::process::id());
+        let n = node(&d, "test").unwrap();
+        let hal = open_services(&n, &d, ServiceSettings { max_buffer: 8 }).unwrap();
+        let live = open_live_services(&n, &d).unwrap();
+        let relay = live.state.publisher_builder().create().unwrap();
+        let viewer = live.state.subscriber_builder().buffer_size(LIVE_BUFFER).create().unwrap();
+        let logger = hal.state.subscriber_builder().create().unwrap();
+        assert_eq!(hal.state.dynamic_config().number_of_subscribers(), 1);
+        assert_eq!(relay.send_copy(StateSample { seq: 7, ..Default::default() }).unwrap(), 1);
+        assert_eq!(viewer.receive().unwrap().map(|s| s.seq), Some(7));
+        assert!(logger.receive().unwrap().is_none());
+        drop((relay, viewer, logger, live, hal, n));
+        assert!(remove_deployment_domain(&d).unwrap());
     }
 }

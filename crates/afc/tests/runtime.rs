@@ -719,7 +719,11 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
     let _g = serial();
     let modules = node_modules();
     let (cfg, out, deployment) = test_config("ex1-pendulum-thm2", "monitor", "");
-    // The monitor first, so that it subscribes before the HAL's loop; any free port.
+    let run = spawn_run(&cfg, &out, &["--duration", "5"]);
+    wait_for_pid("hal", &cfg);
+    std::thread::sleep(Duration::from_millis(1000));
+    // The monitor joins the run under way (it reads the logger's live copies, so the HAL has no
+    // connection to make); any free port.
     let mut monitor = afc()
         .arg("monitor")
         .arg(&cfg)
@@ -732,9 +736,6 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
     let first = lines.next().expect("the monitor says where it serves").unwrap();
     let url =
         first.split_whitespace().find(|w| w.starts_with("ws://")).unwrap_or_else(|| panic!("{first}")).to_string();
-    let run = spawn_run(&cfg, &out, &["--duration", "5"]);
-    wait_for_pid("hal", &cfg);
-    std::thread::sleep(Duration::from_millis(1000));
     // During the run: @foxglove/ws-protocol's client subscribes to every channel for 2 s.
     let client = Command::new("node")
         .arg(root().join("tools/foxglove-client"))
@@ -798,7 +799,7 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
     assert!(messages.iter().any(|m| m["topic"] == "/monitor"), "no counters");
     let stopped = last.iter().find(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{last:?}"));
     assert!(stopped.contains("\"lost\":{\"command\":0,\"hal_status\":0,\"state\":0}"), "{stopped}");
-    // Subscribed before the HAL's loop: no allocation in it; and the last node out cleaned up.
+    // Joined during the run, and the HAL allocated nothing; the last node out cleaned up.
     assert_eq!(summary.rt_allocations, 0);
     assert!(shm_left(&deployment).is_empty(), "{:?}", shm_left(&deployment));
 }

@@ -2,6 +2,10 @@
 //! (`afc_mcap::Writer`: zstd chunks, protobuf messages with their descriptors, or JSON with
 //! `logger.encoding = "json"`), which Foxglove and PlotJuggler open, and optionally CSV.
 //!
+//! It republishes every sample it takes on the deployment's live services
+//! ([`afc_ipc::LiveServices`]), which `afc monitor` and `afc run`'s progress line read, so that
+//! they cost the HAL nothing.
+//!
 //! It can never block the loop: the services use safe overflow, so a logger that falls more
 //! than its buffer (`ipc.logger_buffer` samples) behind loses its oldest samples rather than
 //! stalling a publisher. Every lost sample is counted from the publication indexes each sample
@@ -225,6 +229,8 @@ impl CycleTimes {
 /// One topic's subscriber and what the logger knows of it.
 struct Topic<T: afc_ipc::Payload> {
     sub: afc_ipc::iceoryx2::port::subscriber::Subscriber<afc_ipc::iceoryx2::service::ipc::Service, T, ()>,
+    /// The topic's live copy (`afc_ipc::LiveServices`): each sample taken is republished there.
+    relay: afc_ipc::iceoryx2::port::publisher::Publisher<afc_ipc::iceoryx2::service::ipc::Service, T, ()>,
     /// The channel index in the MCAP file (0 state, 1 command, 2 status).
     channel: usize,
     count: TopicCount,
@@ -256,6 +262,8 @@ impl<T: afc_ipc::Payload> Topic<T> {
             let Ok(Some(sample)) = self.sub.receive() else { break };
             let v: T = *sample;
             any = true;
+            // The live view first (a viewer that falls behind loses its own oldest samples).
+            let _ = self.relay.send_copy(v);
             count(&mut self.count, (self.index)(&v), self.from_zero);
             let seq = (self.seq)(&v);
             let t = (self.time)(&v, times).unwrap_or_else(afc_rt::clock::now_ns);
@@ -288,6 +296,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let node = afc_ipc::node(&rt.deployment, "logger")?;
     let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
+    let live = afc_ipc::open_live_services(&node, &rt.deployment)?;
     let name = args.file.clone().unwrap_or_else(|| "afc.mcap".into());
     let stem = name.trim_end_matches(".mcap").to_string();
     let order = cfg.plant.order();
@@ -303,6 +312,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let buffer = rt.logger_buffer;
     let mut state = Topic::<StateSample> {
         sub: services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
+        relay: live.state.publisher_builder().create().context("live state publisher")?,
         channel: 0,
         count: TopicCount::default(),
         csv: csv("state", fields::csv_header::<StateSample>(order))?,
@@ -314,6 +324,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     };
     let mut command = Topic::<CommandSample> {
         sub: services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
+        relay: live.command.publisher_builder().create().context("live command publisher")?,
         channel: 1,
         count: TopicCount::default(),
         csv: csv("command", fields::csv_header::<CommandSample>(order))?,
@@ -325,6 +336,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     };
     let mut status = Topic::<HalStatus> {
         sub: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
+        relay: live.status.publisher_builder().create().context("live status publisher")?,
         channel: 2,
         count: TopicCount::default(),
         csv: csv("hal_status", fields::csv_header::<HalStatus>(order))?,

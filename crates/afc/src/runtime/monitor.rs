@@ -1,9 +1,12 @@
 //! `afc monitor CONFIG`: the deployment's topics, live, over the Foxglove WebSocket protocol
 //! (`foxglove.websocket.v1`), for Foxglove, PlotJuggler or any client of the protocol.
 //!
-//! It is a subscriber like the logger, outside the real-time path: safe overflow, so a slow
-//! monitor (or a slow client) loses samples, counted from the publication indexes, and never
-//! holds up a publisher. It advertises the MCAP log's channels with the same schemas (`/state`,
+//! It reads the logger's live copies of the topics ([`afc_ipc::LiveServices`]), not the HAL's
+//! services, so it costs the HAL nothing and may join or leave a run at any time; a deployment
+//! whose logger is not running shows nothing. It reads as the logger does, outside the real-time
+//! path: safe overflow, so a slow monitor (or a slow client) loses samples, counted from the HAL's
+//! and the controller's publication indexes (which the relay keeps: a loss of the logger's counts
+//! here too), and never holds up a publisher. It advertises the MCAP log's channels with the same schemas (`/state`,
 //! `/command`, `/hal_status`, protobuf with their `FileDescriptorSet`s) and stamps each message
 //! with the log's time, and adds `/monitor` (JSON), four times a second: the HAL's misses, the
 //! worst wake-up and state-to-command latency since the last one, and the monitor's own losses.
@@ -24,7 +27,7 @@ use std::time::{Duration, Instant};
 use afc_config::Config;
 use afc_ipc::fields::Described;
 use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
-use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
+use afc_ipc::{CommandSample, HalStatus, StateSample};
 use afc_report::TopicCount;
 use afc_rt::signals;
 use anyhow::{Context, Result, bail};
@@ -42,8 +45,6 @@ const TOPICS: [&str; 4] = ["/state", "/command", "/hal_status", "/monitor"];
 const COUNTERS: u32 = 3;
 /// Messages a client may fall behind before it loses the newest ones.
 const CLIENT_QUEUE: usize = 8192;
-/// Samples per topic the monitor may fall behind the HAL before it loses the oldest.
-const BUFFER: usize = 4096;
 /// How often the counters are sent.
 const COUNTER_INTERVAL: Duration = Duration::from_millis(250);
 
@@ -273,9 +274,12 @@ pub fn run(args: MonitorArgs) -> Result<()> {
     let cfg = Config::load(&args.config)?;
     let rt = &cfg.runtime;
     let node = afc_ipc::node(&rt.deployment, "monitor")?;
-    let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
-    let buffer = BUFFER.min(rt.logger_buffer);
-    // Each subscriber, and whether its topic had no publisher yet (so its first sample is index 0).
+    // The logger's live copies of the topics, not the HAL's services: a subscriber there costs the
+    // HAL nothing, whenever it joins.
+    let services = afc_ipc::open_live_services(&node, &rt.deployment)?;
+    let buffer = afc_ipc::LIVE_BUFFER;
+    // Each subscriber, and whether its topic had no publisher (no logger) yet: then its first
+    // sample is the run's first (index 0).
     let state = (
         services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
         services.state.dynamic_config().number_of_publishers() == 0,

@@ -1,11 +1,8 @@
 //! The progress line of `afc run` on a terminal: cycles, misses so far and the sample time run
 //! of the total, a few times a second, drawn by a thread of the supervisor (never by a real-time
-//! process). It reads the HAL's `hal_status` topic as any subscriber does: safe overflow and a
-//! small buffer, so it can never hold the HAL up; it costs the HAL one more delivery per status
-//! publish, which is why it subscribes only when stderr is a terminal. Off a terminal nothing is
-//! drawn and nothing is subscribed. It subscribes before the HAL starts: a publisher connects to
-//! a new subscriber inside its next send, which allocates, and the HAL makes its connections
-//! before its loop.
+//! process). It reads the logger's live copy of `hal_status` ([`afc_ipc::LiveServices`]), not the
+//! HAL's: safe overflow and a small buffer, and no delivery or connection of the HAL's. Off a
+//! terminal nothing is drawn and nothing is subscribed.
 
 use std::io::{IsTerminal, Write};
 use std::sync::Arc;
@@ -13,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use afc_ipc::{HalStatus, ServiceSettings};
+use afc_ipc::HalStatus;
 
 /// How often the line is redrawn.
 const INTERVAL: Duration = Duration::from_millis(250);
@@ -55,7 +52,7 @@ impl Progress {
     /// Starts the line when stderr is a terminal, and returns once it has subscribed; `None`
     /// off a terminal (or if the deployment's status topic cannot be opened, with a warning: the
     /// run goes on without it).
-    pub fn start(deployment: &str, settings: ServiceSettings, total: u64, period_s: f64) -> Option<Progress> {
+    pub fn start(deployment: &str, total: u64, period_s: f64) -> Option<Progress> {
         if !std::io::stderr().is_terminal() {
             return None;
         }
@@ -66,7 +63,7 @@ impl Progress {
         let thread = std::thread::Builder::new()
             .name("afc-progress".into())
             .spawn(move || {
-                if let Err(e) = draw(&d, settings, total, period_s, &flag, &tx) {
+                if let Err(e) = draw(&d, total, period_s, &flag, &tx) {
                     eprintln!("afc run: warning: no progress line: {e:#}");
                 }
             })
@@ -88,14 +85,13 @@ impl Progress {
 
 fn draw(
     deployment: &str,
-    settings: ServiceSettings,
     total: u64,
     period_s: f64,
     stop: &AtomicBool,
     subscribed: &std::sync::mpsc::SyncSender<()>,
 ) -> anyhow::Result<()> {
     let node = afc_ipc::node(deployment, "progress")?;
-    let services = afc_ipc::open_services(&node, deployment, settings)?;
+    let services = afc_ipc::open_live_services(&node, deployment)?;
     let sub = services.status.subscriber_builder().buffer_size(BUFFER).create()?;
     let _ = subscribed.send(());
     let mut newest: Option<HalStatus> = None;

@@ -247,9 +247,8 @@ impl Session {
             no_energise: spec.no_energise,
             controller_ends_run: spec.controller_ends_run,
         };
-        // On a terminal, the progress line; it subscribes before the HAL starts.
-        let settings = afc_ipc::ServiceSettings { max_buffer: rt.logger_buffer };
-        let progress = spec.progress_period.and_then(|p| Progress::start(&rt.deployment, settings, spec.cycles, p));
+        // On a terminal, the progress line (from the logger's live copy of the HAL's status).
+        let progress = spec.progress_period.and_then(|p| Progress::start(&rt.deployment, spec.cycles, p));
         let (procs, vdrive) = match start(&launcher, rt, &spec.out) {
             Ok(started) => started,
             Err(e) => {
