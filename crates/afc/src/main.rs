@@ -6,6 +6,7 @@ mod can;
 mod check;
 mod identify;
 mod log;
+mod plot;
 mod progress;
 mod pulse;
 mod reproduce;
@@ -74,6 +75,12 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Draw a real-time run's figures into its directory: those of `afc sim` from the MCAP log,
+    /// the HAL's wake-up and end-to-end latency histograms, the misses over time (PNG).
+    Plot {
+        /// The run directory of `afc run` (`out/run-DEPLOYMENT`, or its `--out`).
+        run_dir: PathBuf,
+    },
     /// Run the HAL, controller and logger as separate processes over iceoryx2, supervised.
     Run(runtime::run::RunArgs),
     /// Identify the axis behind the HAL (inertia, friction, delay, noise, resonance) with a
@@ -90,6 +97,9 @@ enum Command {
     Controller(runtime::controller::ControllerArgs),
     /// The logger process: writes every service to an MCAP file (and optionally CSV).
     Logger(runtime::logger::LoggerArgs),
+    /// Serve a deployment's topics live over the Foxglove WebSocket protocol (Foxglove,
+    /// PlotJuggler): the MCAP log's channels and schemas, and latency and miss counters.
+    Monitor(runtime::monitor::MonitorArgs),
     /// The CAN drive: `afc can inspect EDS` prints what the boot writes to a drive of that data
     /// sheet, in order, and every warning and refusal (no bus); `afc can pulse-check CONFIG`
     /// proves the loop's sign with a short torque pulse before the first enabled run.
@@ -134,12 +144,14 @@ fn main() -> ExitCode {
         }
         Command::Batch(a) => batch::run(a),
         Command::Reproduce { configs, out, no_plots } => reproduce::run(configs, &out, !no_plots),
+        Command::Plot { run_dir } => plot::run(&run_dir),
         Command::Run(a) => runtime::run::run(a),
         Command::Identify(a) => identify::run(a),
         Command::Tune(a) => tune::run(a),
         Command::Hal(a) => runtime::hal::run(a),
         Command::Controller(a) => runtime::controller::run(a),
         Command::Logger(a) => runtime::logger::run(a),
+        Command::Monitor(a) => runtime::monitor::run(a),
         Command::Vdrive(a) => runtime::vdrive::run(a),
         Command::Can(a) => match can::run(a) {
             Ok(code) => return code,

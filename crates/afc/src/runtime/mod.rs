@@ -8,7 +8,9 @@ pub mod controller;
 pub mod hal;
 pub mod identify;
 pub mod logger;
+pub mod monitor;
 pub mod policy;
+pub mod progress;
 pub mod run;
 pub mod vdrive;
 
