@@ -100,7 +100,13 @@ fn the_master_passes_the_hal_conformance_suite_against_the_virtual_drive() {
     let make = || {
         let node = NEXT_NODE.fetch_add(1, Ordering::Relaxed);
         drives.push(DriveThread::start(node));
-        CanHal::open(settings(node, true)).unwrap()
+        // The suite activates two HALs one after the other and then reads the first: the first
+        // drive's watchdogs must outlast the second's activation, which the emulated guest can
+        // stretch past 500 ms when its host is busy (the watchdogs have their own tests).
+        let mut s = settings(node, true);
+        s.can.rpdo_deadline_ms = 10_000;
+        s.can.consumer_timeout_ms = 10_000;
+        CanHal::open(s).unwrap()
     };
     afc_hal::conformance::run_all(
         make,
