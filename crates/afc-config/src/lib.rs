@@ -12,11 +12,13 @@
 mod identify;
 pub mod raw;
 mod sweep;
+pub mod tuning;
 
 pub use identify::IdentifyConfig;
 pub use sweep::Sweep;
 /// The TOML crate the overrides' values come from.
 pub use toml;
+pub use tuning::{KeyLimit, LiveReference, TuningConfig};
 
 /// A set of overrides: `(dotted key, value)` pairs, applied in order.
 pub type Overrides = Vec<(String, toml::Value)>;
@@ -258,6 +260,8 @@ pub struct Config {
     pub runtime: RuntimeConfig,
     /// `[identify]`: the experiment of `afc identify`.
     pub identify: IdentifyConfig,
+    /// `[tuning]`: what `afc set` may change live.
+    pub tuning: TuningConfig,
     /// Conditions that do not stop the run but deserve to be read (printed by `afc check`).
     pub warnings: Vec<String>,
     /// The overrides applied to the file (empty for the file as written).
@@ -778,6 +782,7 @@ fn validate(file: raw::File, path: &Path, overrides: Overrides) -> Result<Config
 
     let identify =
         identify::validate(&file.identify, &run, &runtime, &plant, params.output_limit.map(|o| o.max_abs), err)?;
+    let tuning = tuning::validate(&file.tuning, &params, &reference.signal, err)?;
     Ok(Config {
         path: path.into(),
         run,
@@ -787,6 +792,7 @@ fn validate(file: raw::File, path: &Path, overrides: Overrides) -> Result<Config
         paper,
         runtime,
         identify,
+        tuning,
         warnings,
         overrides,
     })

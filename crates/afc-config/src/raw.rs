@@ -39,6 +39,8 @@ pub struct File {
     pub vdrive: VDrive,
     #[serde(default)]
     pub identify: Identify,
+    #[serde(default)]
+    pub tuning: crate::tuning::RawTuning,
 }
 
 /// `[identify]`: the experiment of `afc identify` (every key optional).

@@ -20,8 +20,10 @@ use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
 
-/// Bumped on every change of a payload's layout or meaning (3: [`command_flags`]).
-pub const PROTOCOL_VERSION: u32 = 3;
+/// Bumped on every change of a payload's layout or meaning (3: [`command_flags`]; 4: the
+/// command carries the state it answers and its controller's session, for replay, and the
+/// [`ControllerStart`] and [`ParamChange`] records).
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Capacity of the state vector (the controller supports orders up to this).
 pub const MAX_STATE: usize = 8;
 
@@ -130,6 +132,13 @@ pub struct CommandSample {
     pub t_rx_mono_ns: u64,
     /// CLOCK_MONOTONIC when the command was published, ns.
     pub t_mono_ns: u64,
+    /// The controller process that computed it (its pid; [`ControllerStart::session`]).
+    pub session: u32,
+    /// Valid entries of `x`.
+    pub order: u32,
+    /// The state this command answers, exactly as the controller used it (replay re-runs the
+    /// controller from these).
+    pub x: [f64; MAX_STATE],
 }
 
 impl Default for CommandSample {
@@ -152,8 +161,254 @@ impl Default for CommandSample {
             compute_ns: 0,
             t_rx_mono_ns: 0,
             t_mono_ns: 0,
+            session: 0,
+            order: 0,
+            x: [0.0; MAX_STATE],
         }
     }
+}
+
+/// Number of FCMAC weights a [`ControllerStart`] carries (`afcmac::WEIGHTS`).
+pub const WEIGHTS: usize = 12;
+
+/// Bits of [`ControllerStart::flags`].
+pub mod start_flags {
+    /// The adaptive state was restored from a snapshot (`restored_seq`, `d_hat`, `w`).
+    pub const RESTORED: u32 = 1 << 0;
+}
+
+/// A controller process's start (or restart), published once before its loop: what its
+/// commands depend on besides the states and the configuration.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::ControllerStart")]
+#[repr(C)]
+pub struct ControllerStart {
+    pub version: u32,
+    /// [`start_flags`].
+    pub flags: u32,
+    /// Its pid, which its commands carry ([`CommandSample::session`]).
+    pub session: u64,
+    /// The executable's build id ([`build_id`]): bit-exact replay holds within one build.
+    pub build_id: u64,
+    /// FNV-1a of the configuration text it validated ([`text_hash`]).
+    pub config_hash: u64,
+    /// The cycle of the snapshot it restored (with [`start_flags::RESTORED`]).
+    pub restored_seq: u64,
+    /// Parameter changes it received from the run's change list and applied before its loop.
+    pub changes_loaded: u64,
+    /// CLOCK_MONOTONIC at the record's publication, ns.
+    pub t_mono_ns: u64,
+    /// The restored `D_hat` (with [`start_flags::RESTORED`]).
+    pub d_hat: f64,
+    /// The restored weights `w_hat` (with [`start_flags::RESTORED`]).
+    pub w: [f64; WEIGHTS],
+}
+
+impl Default for ControllerStart {
+    fn default() -> Self {
+        ControllerStart {
+            version: PROTOCOL_VERSION,
+            flags: 0,
+            session: 0,
+            build_id: 0,
+            config_hash: 0,
+            restored_seq: 0,
+            changes_loaded: 0,
+            t_mono_ns: 0,
+            d_hat: 0.0,
+            w: [0.0; WEIGHTS],
+        }
+    }
+}
+
+/// The keys a live change can set ([`ParamChange::keys`], the tuning service's requests).
+pub mod param_keys {
+    pub const GAMMA1: u32 = 1 << 0;
+    pub const GAMMA2: u32 = 1 << 1;
+    pub const SIGMA1: u32 = 1 << 2;
+    pub const SIGMA2: u32 = 1 << 3;
+    pub const BETA: u32 = 1 << 4;
+    /// The reference signal's kind ([`super::ref_kind`]).
+    pub const REF_KIND: u32 = 1 << 5;
+    pub const REF_AMPLITUDE: u32 = 1 << 6;
+    pub const REF_PERIOD: u32 = 1 << 7;
+    /// Every key, in the order of [`NAMES`].
+    pub const ALL: [u32; 8] = [GAMMA1, GAMMA2, SIGMA1, SIGMA2, BETA, REF_KIND, REF_AMPLITUDE, REF_PERIOD];
+    /// The keys' names on the command line (`afc set D gamma1=40`).
+    pub const NAMES: [&str; 8] =
+        ["gamma1", "gamma2", "sigma1", "sigma2", "beta", "reference.kind", "reference.amplitude", "reference.period"];
+}
+
+/// The reference signal kinds a live change can choose ([`ParamChange::ref_kind`]).
+pub mod ref_kind {
+    pub const CONSTANT: u32 = 0;
+    pub const SQUARE: u32 = 1;
+    pub const SINE: u32 = 2;
+    pub const NAMES: [&str; 3] = ["constant", "square", "sine"];
+}
+
+/// A parameter change as applied: the cycle it took effect in and the whole parameter set
+/// after it. Published by the controller's tuning thread and logged, so replay applies it at
+/// the same cycle.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::ParamChange")]
+#[repr(C)]
+pub struct ParamChange {
+    pub version: u32,
+    /// The keys the request set ([`param_keys`]).
+    pub keys: u32,
+    /// The cycle it took effect in: the command answering this cycle is the first with it.
+    pub seq: u64,
+    /// Changes of the run before this one (0 for the first).
+    pub index: u64,
+    /// The controller process that applied it (its pid).
+    pub session: u64,
+    /// The requesting process's user.
+    pub requester_uid: u32,
+    /// [`ref_kind`] after the change.
+    pub ref_kind: u32,
+    pub gamma1: f64,
+    pub gamma2: f64,
+    /// sigma1, sigma2, beta: 0 for a Theorem 1 (switching) controller, which has none.
+    pub sigma1: f64,
+    pub sigma2: f64,
+    pub beta: f64,
+    pub ref_amplitude: f64,
+    pub ref_period: f64,
+    /// CLOCK_MONOTONIC when it was applied, ns.
+    pub t_mono_ns: u64,
+}
+
+impl Default for ParamChange {
+    fn default() -> Self {
+        ParamChange {
+            version: PROTOCOL_VERSION,
+            keys: 0,
+            seq: 0,
+            index: 0,
+            session: 0,
+            requester_uid: 0,
+            ref_kind: 0,
+            gamma1: 0.0,
+            gamma2: 0.0,
+            sigma1: 0.0,
+            sigma2: 0.0,
+            beta: 0.0,
+            ref_amplitude: 0.0,
+            ref_period: 0.0,
+            t_mono_ns: 0,
+        }
+    }
+}
+
+/// Most keys one request of the tuning service sets.
+pub const MAX_SET_KEYS: usize = 8;
+
+/// A request of the tuning service (`afc/D/tune`, request-response): set `keys[..count]` to
+/// `values[..count]` at the next cycle boundary.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::SetRequest")]
+#[repr(C)]
+pub struct SetRequest {
+    pub version: u32,
+    /// The requesting process's effective uid, as it states it (see the tuning service's
+    /// threat model in OPERATIONS.md: the deployment's files being its user's alone is what
+    /// keeps other users out; this is a second check).
+    pub uid: u32,
+    pub count: u32,
+    pub _reserved: u32,
+    /// [`param_keys`] bits, one per entry.
+    pub keys: [u32; MAX_SET_KEYS],
+    pub values: [f64; MAX_SET_KEYS],
+}
+
+impl Default for SetRequest {
+    fn default() -> Self {
+        SetRequest {
+            version: PROTOCOL_VERSION,
+            uid: 0,
+            count: 0,
+            _reserved: 0,
+            keys: [0; MAX_SET_KEYS],
+            values: [0.0; MAX_SET_KEYS],
+        }
+    }
+}
+
+/// [`SetResponse::status`] values.
+pub mod set_status {
+    /// Applied: `cycle` is the cycle it took effect in.
+    pub const APPLIED: u32 = 0;
+    /// Refused: nothing changed; `reason` says why.
+    pub const REFUSED: u32 = 1;
+    /// Not applied in time (no cycle ran: the HAL is stopped or stalled): nothing changed.
+    pub const NOT_APPLIED: u32 = 2;
+}
+
+/// Bytes of [`SetResponse::reason`].
+pub const REASON_BYTES: usize = 384;
+
+/// The tuning service's answer.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::SetResponse")]
+#[repr(C)]
+pub struct SetResponse {
+    pub version: u32,
+    /// [`set_status`].
+    pub status: u32,
+    /// The cycle it took effect in (applied).
+    pub cycle: u64,
+    /// The change's number in the run ([`ParamChange::index`]).
+    pub index: u64,
+    /// Why it was refused, UTF-8, NUL-padded.
+    pub reason: [u8; REASON_BYTES],
+}
+
+impl Default for SetResponse {
+    fn default() -> Self {
+        SetResponse { version: PROTOCOL_VERSION, status: 0, cycle: 0, index: 0, reason: [0; REASON_BYTES] }
+    }
+}
+
+impl SetResponse {
+    /// The reason as text.
+    pub fn reason(&self) -> String {
+        let end = self.reason.iter().position(|b| *b == 0).unwrap_or(REASON_BYTES);
+        String::from_utf8_lossy(&self.reason[..end]).into_owned()
+    }
+
+    /// A refusal (or non-application) with `reason`, cut to fit at a character boundary.
+    pub fn refused(status: u32, reason: &str) -> SetResponse {
+        let mut r = SetResponse { status, ..Default::default() };
+        let mut end = reason.len().min(REASON_BYTES);
+        while !reason.is_char_boundary(end) {
+            end -= 1;
+        }
+        r.reason[..end].copy_from_slice(&reason.as_bytes()[..end]);
+        r
+    }
+}
+
+/// FNV-1a (64 bits) of `bytes`: the configuration's fingerprint in [`ControllerStart`].
+pub fn text_hash(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// This executable's build id: its length (high 32 bits) and the CRC-32 of its bytes (low 32
+/// bits), read once from `/proc/self/exe` (a few ms for a 30 MB binary). Two processes of one
+/// build agree; a rebuild that changes a byte does not. `None` where the executable cannot be
+/// read.
+pub fn build_id() -> Option<u64> {
+    static ID: std::sync::OnceLock<Option<u64>> = std::sync::OnceLock::new();
+    *ID.get_or_init(|| {
+        let bytes = std::fs::read("/proc/self/exe").ok()?;
+        Some(((bytes.len() as u64) << 32) | u64::from(crc32fast::hash(&bytes)))
+    })
 }
 
 /// What the HAL did in one cycle: its own complete record, for the logger.
@@ -301,6 +556,107 @@ impl Described for CommandSample {
             doc: "CLOCK_MONOTONIC when the command was published, ns",
             get: |c| Value::U(c.t_mono_ns),
         },
+        Field {
+            name: "session",
+            kind: Kind::U32,
+            doc: "the controller process (pid) that computed it",
+            get: |c| Value::U(c.session as u64),
+        },
+        Field { name: "order", kind: Kind::U32, doc: "valid entries of x", get: |c| Value::U(c.order as u64) },
+        Field {
+            name: "x",
+            kind: Kind::State,
+            doc: "the state this command answers, as the controller used it",
+            get: |c| Value::Fs(&c.x[..(c.order as usize).min(MAX_STATE)]),
+        },
+    ];
+}
+
+impl Described for ControllerStart {
+    const SCHEMA: &'static str = "afc.ControllerStart";
+    const UNLOGGED_BYTES: usize = 4; // version
+    const FIELDS: &'static [Field<Self>] = &[
+        Field { name: "session", kind: Kind::U64, doc: "the controller's pid", get: |s| Value::U(s.session) },
+        Field {
+            name: "flags",
+            kind: Kind::U32,
+            doc: "bit 0: restored from a snapshot",
+            get: |s| Value::U(s.flags as u64),
+        },
+        Field { name: "build_id", kind: Kind::U64, doc: "the executable's build id", get: |s| Value::U(s.build_id) },
+        Field {
+            name: "config_hash",
+            kind: Kind::U64,
+            doc: "FNV-1a of the configuration text",
+            get: |s| Value::U(s.config_hash),
+        },
+        Field {
+            name: "restored_seq",
+            kind: Kind::U64,
+            doc: "the cycle of the restored snapshot",
+            get: |s| Value::U(s.restored_seq),
+        },
+        Field {
+            name: "changes_loaded",
+            kind: Kind::U64,
+            doc: "parameter changes of the run applied at start",
+            get: |s| Value::U(s.changes_loaded),
+        },
+        Field { name: "t_mono_ns", kind: Kind::U64, doc: "CLOCK_MONOTONIC, ns", get: |s| Value::U(s.t_mono_ns) },
+        Field { name: "d_hat", kind: Kind::F64, doc: "the restored D_hat", get: |s| Value::F(s.d_hat) },
+        Field { name: "w0", kind: Kind::F64, doc: "restored weight 0", get: |s| Value::F(s.w[0]) },
+        Field { name: "w1", kind: Kind::F64, doc: "restored weight 1", get: |s| Value::F(s.w[1]) },
+        Field { name: "w2", kind: Kind::F64, doc: "restored weight 2", get: |s| Value::F(s.w[2]) },
+        Field { name: "w3", kind: Kind::F64, doc: "restored weight 3", get: |s| Value::F(s.w[3]) },
+        Field { name: "w4", kind: Kind::F64, doc: "restored weight 4", get: |s| Value::F(s.w[4]) },
+        Field { name: "w5", kind: Kind::F64, doc: "restored weight 5", get: |s| Value::F(s.w[5]) },
+        Field { name: "w6", kind: Kind::F64, doc: "restored weight 6", get: |s| Value::F(s.w[6]) },
+        Field { name: "w7", kind: Kind::F64, doc: "restored weight 7", get: |s| Value::F(s.w[7]) },
+        Field { name: "w8", kind: Kind::F64, doc: "restored weight 8", get: |s| Value::F(s.w[8]) },
+        Field { name: "w9", kind: Kind::F64, doc: "restored weight 9", get: |s| Value::F(s.w[9]) },
+        Field { name: "w10", kind: Kind::F64, doc: "restored weight 10", get: |s| Value::F(s.w[10]) },
+        Field { name: "w11", kind: Kind::F64, doc: "restored weight 11", get: |s| Value::F(s.w[11]) },
+    ];
+}
+
+impl Described for ParamChange {
+    const SCHEMA: &'static str = "afc.ParamChange";
+    const UNLOGGED_BYTES: usize = 4; // version
+    const FIELDS: &'static [Field<Self>] = &[
+        Field { name: "seq", kind: Kind::U64, doc: "the cycle it took effect in", get: |c| Value::U(c.seq) },
+        Field { name: "index", kind: Kind::U64, doc: "changes of the run before it", get: |c| Value::U(c.index) },
+        Field { name: "keys", kind: Kind::U32, doc: "param_keys bits set", get: |c| Value::U(c.keys as u64) },
+        Field { name: "session", kind: Kind::U64, doc: "the controller's pid", get: |c| Value::U(c.session) },
+        Field {
+            name: "requester_uid",
+            kind: Kind::U32,
+            doc: "the requesting user",
+            get: |c| Value::U(c.requester_uid as u64),
+        },
+        Field {
+            name: "ref_kind",
+            kind: Kind::U32,
+            doc: "0 constant, 1 square, 2 sine",
+            get: |c| Value::U(c.ref_kind as u64),
+        },
+        Field { name: "gamma1", kind: Kind::F64, doc: "gamma1 after it", get: |c| Value::F(c.gamma1) },
+        Field { name: "gamma2", kind: Kind::F64, doc: "gamma2 after it", get: |c| Value::F(c.gamma2) },
+        Field { name: "sigma1", kind: Kind::F64, doc: "sigma1 after it", get: |c| Value::F(c.sigma1) },
+        Field { name: "sigma2", kind: Kind::F64, doc: "sigma2 after it", get: |c| Value::F(c.sigma2) },
+        Field { name: "beta", kind: Kind::F64, doc: "beta after it", get: |c| Value::F(c.beta) },
+        Field {
+            name: "ref_amplitude",
+            kind: Kind::F64,
+            doc: "the reference's amplitude after it",
+            get: |c| Value::F(c.ref_amplitude),
+        },
+        Field {
+            name: "ref_period",
+            kind: Kind::F64,
+            doc: "the reference's period after it, s",
+            get: |c| Value::F(c.ref_period),
+        },
+        Field { name: "t_mono_ns", kind: Kind::U64, doc: "CLOCK_MONOTONIC, ns", get: |c| Value::U(c.t_mono_ns) },
     ];
 }
 
@@ -452,6 +808,10 @@ pub struct Services {
     pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
     pub command: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
     pub status: ps_factory::PortFactory<ipc::Service, HalStatus, ()>,
+    /// A controller's start record (controller to logger).
+    pub controller_start: ps_factory::PortFactory<ipc::Service, ControllerStart, ()>,
+    /// Parameter changes as applied (controller to logger).
+    pub param_change: ps_factory::PortFactory<ipc::Service, ParamChange, ()>,
     /// Notified by the HAL after each state sample (the controller waits on it).
     pub state_event: event_factory::PortFactory<ipc::Service>,
     /// Notified by the controller after each command (the HAL waits on it).
@@ -512,9 +872,46 @@ pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSett
         state: pubsub(node, deployment, "state", s)?,
         command: pubsub(node, deployment, "command", s)?,
         status: pubsub(node, deployment, "hal_status", s)?,
+        controller_start: pubsub(node, deployment, "controller_start", s)?,
+        param_change: pubsub(node, deployment, "param_change", s)?,
         state_event: event(node, deployment, "state_event")?,
         command_event: event(node, deployment, "command_event")?,
     })
+}
+
+/// The deployment's tuning service (`afc/<deployment>/tune`, request-response): the controller
+/// serves it, `afc set` asks it.
+pub type TuneService =
+    iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, SetRequest, (), SetResponse, ()>;
+
+/// Opens (or creates) the deployment's tuning service.
+pub fn open_tuning(node: &Node<ipc::Service>, deployment: &str) -> Result<TuneService, IpcError> {
+    let name = service_name(deployment, "tune");
+    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
+    node.service_builder(&sname)
+        .request_response::<SetRequest, SetResponse>()
+        .max_clients(4)
+        .max_servers(1)
+        .max_nodes(16)
+        .open_or_create()
+        .map_err(|e| ioerr(format!("opening service {name}"), e))
+}
+
+/// Opens the deployment's tuning service if it exists (never creates it): `None` where no
+/// controller of this user serves it.
+pub fn open_existing_tuning(node: &Node<ipc::Service>, deployment: &str) -> Result<Option<TuneService>, IpcError> {
+    let name = service_name(deployment, "tune");
+    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
+    match node.service_builder(&sname).request_response::<SetRequest, SetResponse>().open() {
+        Ok(s) => Ok(Some(s)),
+        Err(iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist) => Ok(None),
+        Err(e) => Err(ioerr(format!("opening service {name}"), e)),
+    }
+}
+
+/// The effective uid of this process (as [`iceoryx_config`] uses it).
+pub fn effective_uid() -> u32 {
+    euid()
 }
 
 /// Blocks until `listener` has an event or CLOCK_MONOTONIC reaches `deadline_ns` (microsecond
@@ -638,7 +1035,7 @@ mod tests {
     #[test]
     fn payloads_have_a_fixed_layout() {
         assert_eq!(core::mem::size_of::<StateSample>(), 4 + 4 + 8 + 8 + 4 + 4 + 8 + 8 * MAX_STATE);
-        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8 + 8 + 8);
+        assert_eq!(core::mem::size_of::<CommandSample>(), 4 + 4 + 8 + 10 * 8 + 8 + 8 + 8 + 8 + 4 + 4 + 8 * MAX_STATE);
         assert_eq!(core::mem::size_of::<HalStatus>(), 4 + 4 + 8 + 8 + 8 + 8 + 8 + 4 + 4 + 8 + 8);
         assert_eq!(StateSample::default().version, PROTOCOL_VERSION);
     }
@@ -680,6 +1077,8 @@ mod tests {
         let cmd = CommandSample { seq: 9, u: 1.5, w_norm: 2.0, compute_ns: 120, ..Default::default() };
         check_described(&cmd, 2);
         check_described(&HalStatus { seq: 4, applied_u: -0.5, faults: 2, ..Default::default() }, 2);
+        check_described(&ControllerStart { session: 7, d_hat: 2.5, w: [0.25; WEIGHTS], ..Default::default() }, 2);
+        check_described(&ParamChange { seq: 3, gamma1: 40.0, ..Default::default() }, 2);
         // The CSV state columns follow the state's order, and the values land under their names.
         assert_eq!(fields::csv_header::<StateSample>(3), "seq,index,t_mono_ns,hal_flags,order,x0,x1,x2");
         let mut row = String::new();

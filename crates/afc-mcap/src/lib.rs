@@ -181,6 +181,15 @@ impl Writer {
         Ok(())
     }
 
+    /// Writes a metadata record (`name` and its key-value pairs) after the pending chunk; a
+    /// finished file indexes it in its summary.
+    pub fn write_metadata(&mut self, name: &str, pairs: BTreeMap<String, String>) -> io::Result<()> {
+        self.in_chunk = 0;
+        let m = mcap::records::Metadata { name: name.into(), metadata: pairs };
+        self.mcap.write_metadata(&m).map_err(mcap_err)?;
+        self.mcap.flush().map_err(mcap_err)
+    }
+
     /// Messages written so far.
     pub fn message_count(&self) -> u64 {
         self.messages

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use afc_ipc::fields::Described;
 use afc_ipc::proto::{self, Decoded};
-use afc_ipc::{CommandSample, HalStatus, StateSample};
+use afc_ipc::{CommandSample, ControllerStart, HalStatus, ParamChange, StateSample};
 use mcap::read::{ChunkReader, LinearReader};
 use mcap::records::Record;
 use serde_json::{Map, Value};
@@ -49,6 +49,8 @@ pub struct Scanned {
     pub stopped_at: Option<String>,
     pub chunks: Vec<ChunkInfo>,
     pub channels: Vec<Arc<ChannelInfo>>,
+    /// The metadata records (name, key-value pairs), in file order.
+    pub metadata: Vec<(String, std::collections::BTreeMap<String, String>)>,
 }
 
 fn value_of(fields: Vec<(&'static str, Decoded)>) -> Value {
@@ -82,6 +84,8 @@ impl Message {
             ("protobuf", StateSample::SCHEMA) => proto::decode::<StateSample>(&self.data),
             ("protobuf", CommandSample::SCHEMA) => proto::decode::<CommandSample>(&self.data),
             ("protobuf", HalStatus::SCHEMA) => proto::decode::<HalStatus>(&self.data),
+            ("protobuf", ControllerStart::SCHEMA) => proto::decode::<ControllerStart>(&self.data),
+            ("protobuf", ParamChange::SCHEMA) => proto::decode::<ParamChange>(&self.data),
             (enc, schema) => return Err(format!("{}: no decoder for {enc} messages of {schema}", ch.topic)),
         };
         decoded.map(value_of).map_err(|e| format!("{}: {e}", ch.topic))
@@ -186,6 +190,7 @@ pub fn scan(bytes: &[u8], mut each: impl FnMut(&Message)) -> Scanned {
                 });
             }
             Record::Footer(_) => read.complete = true,
+            Record::Metadata(m) => read.metadata.push((m.name.clone(), m.metadata.clone())),
             // The summary repeats the schemas and channels; a file without chunks has them only there.
             r => links.add(r, &mut read),
         }

@@ -8,6 +8,7 @@ mod identify;
 mod log;
 mod progress;
 mod pulse;
+mod replay;
 mod reproduce;
 mod runtime;
 mod sim;
@@ -108,6 +109,12 @@ enum Command {
         #[arg(long, default_value_t = 2.0)]
         timeout: f64,
     },
+    /// Re-runs the controller offline over a run's log and compares every command bit for bit
+    /// (exit status 1 on a divergence, 2 when the log lacks what replay needs).
+    Replay(replay::ReplayArgs),
+    /// Changes a running deployment's reference or adaptive gains at a cycle boundary
+    /// (`afc set DEPLOYMENT gamma1=40 reference.amplitude=0.8`); exit status 1 if refused.
+    Set(runtime::tune::SetArgs),
     /// The logger's MCAP files: `afc log stats FILE...`.
     #[command(subcommand)]
     Log(log::LogCommand),
@@ -144,6 +151,12 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::Log(c) => log::run(c),
+        Command::Replay(a) => return replay::run(a),
+        Command::Set(a) => match runtime::tune::set(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::FAILURE,
+            Err(e) => Err(e),
+        },
         Command::Probe { config, timeout } => runtime::probe(&config, timeout),
         Command::Units { config, out } => units::run(&config, &out),
         Command::Preflight => {

@@ -122,6 +122,17 @@ fn param(key: &'static str, reason: impl Into<String>) -> ParamError {
     ParamError { key, reason: reason.into() }
 }
 
+/// The gains a live change may set ([`Afcmac::set_gains`]). sigma1, sigma2 and beta are those of
+/// Theorem 2's smooth compensation, 0 for a switching (Theorem 1) controller.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Gains {
+    pub gamma1: f64,
+    pub gamma2: f64,
+    pub sigma1: f64,
+    pub sigma2: f64,
+    pub beta: f64,
+}
+
 /// One step's command and the controller's internals, for logging and supervision.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepOutput {
@@ -283,6 +294,76 @@ impl Afcmac {
     }
     pub fn compensation(&self) -> Compensation {
         self.compensation
+    }
+
+    /// The adaptive gains in use.
+    pub fn gains(&self) -> Gains {
+        let (sigma1, sigma2, beta) = match self.compensation {
+            Compensation::Smooth { sigma1, sigma2, beta } => (sigma1, sigma2, beta),
+            Compensation::Switching => (0.0, 0.0, 0.0),
+        };
+        Gains { gamma1: self.gamma1, gamma2: self.gamma2, sigma1, sigma2, beta }
+    }
+
+    /// Checks `g` as [`Afcmac::new`] would check the same gains (positive and finite; with
+    /// smooth compensation Theorem 2's condition against this design's `P` and `Q`; a switching
+    /// controller has no sigma1, sigma2 or beta, which must be 0). Allocates only on an error.
+    pub fn check_gains(&self, g: &Gains) -> Result<(), ParamError> {
+        let positive = |key: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(param(key, format!("must be a finite number > 0, got {v}")))
+            }
+        };
+        positive("gamma1", g.gamma1)?;
+        positive("gamma2", g.gamma2)?;
+        match self.compensation {
+            Compensation::Switching => {
+                if g.sigma1 != 0.0 || g.sigma2 != 0.0 || g.beta != 0.0 {
+                    return Err(param("sigma1", "a Theorem 1 (switching) controller has no sigma1, sigma2 or beta"));
+                }
+            }
+            Compensation::Smooth { .. } => {
+                positive("sigma1", g.sigma1)?;
+                positive("sigma2", g.sigma2)?;
+                positive("beta", g.beta)?;
+                let t2 = self.design.theorem2(g.sigma1, g.sigma2);
+                if !t2.holds() {
+                    return Err(param(
+                        if g.sigma1 >= 0.75 * g.sigma2 { "sigma1" } else { "sigma2" },
+                        format!(
+                            "Theorem 2 needs max(sigma1, 3/4 sigma2) = {:.6} < lambda_min(Q)/lambda_max(P) = {:.6}",
+                            t2.stated, t2.ratio
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Sets the adaptive gains from the next step on: no allocation, no panic (for a real-time
+    /// thread, between two steps). The gains must have passed [`Afcmac::check_gains`]; gains that
+    /// would not are refused here too (returns false, nothing changed), without saying why.
+    pub fn set_gains(&mut self, g: &Gains) -> bool {
+        let ok = |v: f64| v.is_finite() && v > 0.0;
+        if !(ok(g.gamma1) && ok(g.gamma2)) {
+            return false;
+        }
+        if let Compensation::Smooth { .. } = self.compensation {
+            if !(ok(g.sigma1) && ok(g.sigma2) && ok(g.beta) && self.design.theorem2(g.sigma1, g.sigma2).holds()) {
+                return false;
+            }
+            self.compensation = Compensation::Smooth { sigma1: g.sigma1, sigma2: g.sigma2, beta: g.beta };
+            (self.w_decay, self.w_gain) = decay_and_gain(g.sigma1, self.period);
+            (self.d_decay, self.d_gain) = decay_and_gain(g.sigma2, self.period);
+        } else if g.sigma1 != 0.0 || g.sigma2 != 0.0 || g.beta != 0.0 {
+            return false;
+        }
+        self.gamma1 = g.gamma1;
+        self.gamma2 = g.gamma2;
+        true
     }
 
     /// Restores the configured initial weights and `D_hat`, and resets the `s2` estimator.

@@ -19,7 +19,9 @@ pub mod design;
 pub mod fcmac;
 pub mod reference;
 
-pub use controller::{Afcmac, AfcmacParams, Compensation, OutputLimit, S2Estimate, SaturationMode, StepOutput, flags};
+pub use controller::{
+    Afcmac, AfcmacParams, Compensation, Gains, OutputLimit, S2Estimate, SaturationMode, StepOutput, flags,
+};
 pub use design::{Design, DesignError, Theorem2};
 pub use fcmac::{Membership, RULES, WEIGHTS};
 pub use reference::{ReferenceModel, Signal};

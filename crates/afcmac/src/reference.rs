@@ -153,6 +153,9 @@ pub struct ReferenceModel {
     k: u64,
     /// The sample `x0` belongs to.
     k0: u64,
+    /// Live changes of the signal: from sample `.0` on, the signal is `.1` (ordered by sample;
+    /// capacity reserved before the loop by [`ReferenceModel::reserve_changes`]).
+    changes: Vec<(u64, Signal)>,
 }
 
 impl ReferenceModel {
@@ -200,7 +203,7 @@ impl ReferenceModel {
         a[..n].copy_from_slice(coefficients);
         let mut x0 = [0.0; MAX_ORDER];
         x0[..n].copy_from_slice(initial);
-        Ok(ReferenceModel { n, a, gain, ad, bd, x0, x: x0, signal, period, k: 0, k0: 0 })
+        Ok(ReferenceModel { n, a, gain, ad, bd, x0, x: x0, signal, period, k: 0, k0: 0, changes: Vec::new() })
     }
 
     pub fn order(&self) -> usize {
@@ -217,9 +220,46 @@ impl ReferenceModel {
         self.k as f64 * self.period
     }
 
-    /// `r` at the current sample.
+    /// `r` at the current sample: the configured signal, or the last change made at or before it.
     pub fn input(&self) -> f64 {
-        self.signal.value(self.time())
+        let signal = self.changes.iter().rev().find(|(k, _)| *k <= self.k).map_or(&self.signal, |(_, s)| s);
+        signal.value(self.time())
+    }
+
+    /// The signal in effect at sample `k`.
+    pub fn signal_at(&self, k: u64) -> &Signal {
+        self.changes.iter().rev().find(|(c, _)| *c <= k).map_or(&self.signal, |(_, s)| s)
+    }
+
+    /// Room for `n` live changes ([`ReferenceModel::change_signal`] never allocates within it).
+    pub fn reserve_changes(&mut self, n: usize) {
+        self.changes.reserve_exact(n.saturating_sub(self.changes.len()));
+    }
+
+    /// Live changes made so far, with their samples.
+    pub fn changes(&self) -> &[(u64, Signal)] {
+        &self.changes
+    }
+
+    /// From sample `k` on, the signal is `signal`: the state at any sample is then a function of
+    /// the sample and the list of changes, so a restarted controller given the same list rejoins
+    /// the same trajectory. Refused (returns false, nothing changed) for a sample before the
+    /// last change, a signal that fails its checks, or beyond the reserved room: no allocation,
+    /// for a real-time thread, provided `signal` holds no heap data (any but `Piecewise`).
+    pub fn change_signal(&mut self, k: u64, signal: Signal) -> bool {
+        let ordered = self.changes.last().is_none_or(|(last, _)| *last <= k);
+        let fits = self.changes.len() < self.changes.capacity();
+        let bad = matches!(signal, Signal::Piecewise { .. }) || signal.check().is_err();
+        if !ordered || !fits || bad {
+            return false;
+        }
+        self.changes.push((k, signal));
+        if self.k > k {
+            // The state past k was advanced with the old signal: recompute it on the next seek.
+            self.x = self.x0;
+            self.k = self.k0;
+        }
+        true
     }
 
     /// `[yd, yd', ..., yd^(n)]` at the current sample (entries past `n` are zero).
@@ -325,6 +365,38 @@ mod tests {
         b.seek(50);
         b.seek(7777);
         assert_eq!(a.derivatives(), b.derivatives());
+    }
+
+    #[test]
+    fn a_change_of_signal_is_a_function_of_the_sample_and_the_list() {
+        let s = Signal::Square { period: 2.0, low: 0.0, high: 1.0, duty: 0.5 };
+        let mut a = ReferenceModel::new(&[16.0, 8.0], 16.0, &[0.0, 0.0], s.clone(), 0.001).unwrap();
+        let plain = a.clone();
+        a.reserve_changes(2);
+        let sine = Signal::Sine { amplitude: 2.0, frequency: 0.5, phase: 0.0, offset: 0.0 };
+        // Until the change the trajectory is the plain one, bit for bit.
+        a.seek(1500);
+        assert!(a.change_signal(1500, sine.clone()));
+        let mut p = plain.clone();
+        p.seek(1499);
+        a.seek(1499);
+        assert_eq!(a.derivatives(), p.derivatives());
+        // From it on, it is not; and seeking back and forth (a restarted controller given the
+        // list) lands on the same state.
+        a.seek(3000);
+        p.seek(3000);
+        assert_ne!(a.derivatives(), p.derivatives());
+        let mut b = plain.clone();
+        b.reserve_changes(2);
+        assert!(b.change_signal(1500, sine.clone()));
+        b.seek(3000);
+        assert_eq!(a.derivatives(), b.derivatives());
+        // Out of order, a piecewise signal or beyond the room: refused.
+        assert!(!a.change_signal(1000, s.clone()));
+        assert!(!a.change_signal(2000, Signal::Piecewise { durations: vec![1.0], values: vec![1.0] }));
+        assert!(a.change_signal(2000, s.clone()));
+        assert!(!a.change_signal(2500, s));
+        assert_eq!(a.changes().len(), 2);
     }
 
     #[test]

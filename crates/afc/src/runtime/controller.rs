@@ -25,7 +25,8 @@ use afc_rt::latency::Latency;
 use afc_rt::{alloc_count, signals};
 use anyhow::{Context, Result};
 
-use super::{RoleArgs, ready, realtime_setup, write_report};
+use super::law::Law;
+use super::{RoleArgs, ready, realtime_setup, tune, write_report};
 
 /// The adaptive state, shared with the snapshot thread through a sequence lock: the loop only
 /// stores atomics (no lock, no allocation); the reader retries until it sees a whole update.
@@ -189,6 +190,8 @@ type Ipc = afc_ipc::iceoryx2::service::ipc::Service;
 struct Ports {
     state: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>,
     command: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
+    /// The start record, for the logger (and replay).
+    start: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, afc_ipc::ControllerStart, ()>,
     listener: afc_ipc::iceoryx2::port::listener::Listener<Ipc>,
     /// Tells the HAL a command is there (it blocks on it).
     notifier: afc_ipc::iceoryx2::port::notifier::Notifier<Ipc>,
@@ -204,6 +207,7 @@ impl Ports {
         Ok(Ports {
             state: services.state.subscriber_builder().buffer_size(16).create().context("state subscriber")?,
             command: services.command.publisher_builder().create().context("command publisher")?,
+            start: services.controller_start.publisher_builder().create().context("start record publisher")?,
             listener: services.state_event.listener_builder().create().context("state listener")?,
             notifier: services.command_event.notifier_builder().create().context("command notifier")?,
             _services: services,
@@ -277,12 +281,7 @@ impl Waiter {
 
 /// The control step with everything it keeps between samples.
 struct Stepper {
-    ctrl: afcmac::Afcmac,
-    reference: afcmac::ReferenceModel,
-    n: usize,
-    bumpless: bool,
-    engage_seq: Option<u64>,
-    ramp_samples: f64,
+    law: Law,
     period_ns: u64,
     /// Test hook: stall every EVERY-th sample for PERIODS periods.
     stall: Option<(u64, u64)>,
@@ -293,12 +292,13 @@ struct Stepper {
     gaps: u64,
     gap_list: Vec<[u64; 2]>,
     first_seq: Option<u64>,
-    last_seq: Option<u64>,
+    session: u32,
 }
 
 impl Stepper {
-    /// The command answering state sample `s`, received at `t_rx`.
-    fn answer(&mut self, s: &StateSample, t_rx: u64) -> CommandSample {
+    /// The command answering state sample `s`, received at `t_rx`, with the change `change`
+    /// (taken from the tuning mailbox) applied first, between the previous step and this one.
+    fn answer(&mut self, s: &StateSample, t_rx: u64, mailbox: &tune::Mailbox) -> CommandSample {
         let k = s.seq;
         // The stall comes at the first sample answered at or after each EVERY-1, 2 EVERY-1, ...
         // (a late sample may have been skipped: the stall must still happen).
@@ -311,56 +311,52 @@ impl Stepper {
             sleep_until_ns(now_ns() + periods * self.period_ns);
         }
         let t0 = now_ns();
-        if self.last_seq.is_none_or(|l| k != l + 1) {
-            if let Some(l) = self.last_seq {
-                self.gaps += 1;
-                if self.gap_list.len() < self.gap_list.capacity() {
-                    self.gap_list.push([l, k]);
-                }
-            }
-            self.ctrl.reset_s2();
-            if self.bumpless && self.engage_seq.is_none() {
-                // Start the reference from the measured state; ramp the command in.
-                let mut init = [0.0; afc_ipc::MAX_STATE];
-                init[..self.n].copy_from_slice(&s.x[..self.n]);
-                self.reference.restart_at(k, &init[..self.n]);
-                self.engage_seq = Some(k);
+        if let Some(change) = mailbox.take(k) {
+            let applied = self.law.apply(&change).is_ok();
+            mailbox.finish(k, t0, applied);
+        }
+        if let Some(l) = self.law.last_seq
+            && k != l + 1
+        {
+            self.gaps += 1;
+            if self.gap_list.len() < self.gap_list.capacity() {
+                self.gap_list.push([l, k]);
             }
         }
-        // One step forward on consecutive samples; a catch-up after a gap or a restart.
-        self.reference.seek(k);
         self.first_seq.get_or_insert(k);
-        let yd = self.reference.derivatives();
-        let out = self.ctrl.step(&s.x[..self.n], &yd);
-        let alpha = match self.engage_seq {
-            Some(k0) => ((k - k0) as f64 / self.ramp_samples).min(1.0),
-            None => 1.0,
-        };
+        let mut cmd = self.law.step(k, &s.x);
         let compute_ns = now_ns() - t0;
         self.compute.record(compute_ns);
-        let cmd = CommandSample {
-            version: PROTOCOL_VERSION,
-            flags: out.flags,
-            seq: k,
-            u: alpha * out.u,
-            u_fcmac: out.u_fcmac,
-            u_r: out.u_r,
-            d_hat: out.d_hat,
-            e: out.e,
-            e_s: out.e_s,
-            s1: out.s1,
-            s2: out.s2,
-            yd: yd[0],
-            w_norm: out.w_norm,
-            index: self.index,
-            compute_ns,
-            t_rx_mono_ns: t_rx,
-            t_mono_ns: now_ns(),
-        };
+        cmd.index = self.index;
+        cmd.session = self.session;
+        cmd.compute_ns = compute_ns;
+        cmd.t_rx_mono_ns = t_rx;
+        cmd.t_mono_ns = now_ns();
         self.index += 1;
         self.steps += 1;
-        self.last_seq = Some(k);
         cmd
+    }
+}
+
+/// Publishes the start record for the logger (before the loop: it allocates).
+fn publish_start(ports: &Ports, cfg_text: &[u8], law: &Law, restored: Option<u64>, loaded: usize) {
+    let mut start = afc_ipc::ControllerStart {
+        session: u64::from(std::process::id()),
+        build_id: afc_ipc::build_id().unwrap_or(0),
+        config_hash: afc_ipc::text_hash(cfg_text),
+        changes_loaded: loaded as u64,
+        t_mono_ns: now_ns(),
+        ..Default::default()
+    };
+    if let Some(seq) = restored {
+        start.flags |= afc_ipc::start_flags::RESTORED;
+        start.restored_seq = seq;
+        start.d_hat = law.ctrl.d_hat();
+        start.w = *law.ctrl.weights();
+    }
+    let _ = ports.start.update_connections();
+    if ports.start.send_copy(start).is_err() {
+        eprintln!("afc controller: warning: the start record could not be published (replay will refuse this run)");
     }
 }
 
@@ -374,13 +370,35 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     #[cfg(not(feature = "test-hooks"))]
     let stall: Option<(u64, u64)> = None;
     signals::install();
-    let cfg = Config::load(&args.config)?;
+    let cfg_text = std::fs::read(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
+    let cfg = Config::parse(&String::from_utf8_lossy(&cfg_text), &args.config)?;
     let rt = &cfg.runtime;
     let period_ns = (cfg.run.sample_period * 1e9).round() as u64;
-    let mut ctrl = cfg.build_controller();
+    let mut law = Law::new(&cfg);
     // The adaptive state restarts from the configured initial values, or from a snapshot.
-    let snapshots = Snapshots::start(&cfg, &args.out, &mut ctrl);
+    let snapshots = Snapshots::start(&cfg, &args.out, &mut law.ctrl);
+    // The run's parameter changes so far: a restarted controller rejoins them.
+    let changes = tune::load_changes(&args.out)?;
+    for c in &changes {
+        if law.apply(c).is_err() {
+            anyhow::bail!("{}: change {} does not apply to this configuration", tune::CHANGES_FILE, c.index);
+        }
+    }
+    if !changes.is_empty() {
+        eprintln!(
+            "afc controller: {} parameter change(s) of the run applied (from {})",
+            changes.len(),
+            tune::CHANGES_FILE
+        );
+    }
     let ports = Ports::open(&cfg)?;
+    publish_start(&ports, &cfg_text, &law, snapshots.restored, changes.len());
+    let tuner = tune::Tuner::start(tune::TunerStart {
+        cfg: cfg.clone(),
+        ctrl: law.ctrl.clone(),
+        out: args.out.clone(),
+        changes,
+    })?;
     realtime_setup(
         "controller",
         &afc_rt::setup::RtRequest {
@@ -391,12 +409,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     );
     let (policy, prio) = afc_rt::setup::current_policy();
     let mut stepper = Stepper {
-        n: ctrl.order(),
-        ctrl,
-        reference: cfg.build_reference(),
-        bumpless: rt.bumpless,
-        engage_seq: None,
-        ramp_samples: (rt.ramp / cfg.run.sample_period).max(1.0),
+        law,
         period_ns,
         stall,
         next_stall: stall.map_or(u64::MAX, |(every, _)| every - 1),
@@ -406,7 +419,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
         gaps: 0,
         gap_list: Vec::with_capacity(1024),
         first_seq: None,
-        last_seq: None,
+        session: std::process::id(),
     };
     let mut waiter = Waiter {
         wait: rt.wait,
@@ -434,12 +447,12 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
         if s.version != PROTOCOL_VERSION {
             continue;
         }
-        let cmd = stepper.answer(&s, t_rx);
+        let cmd = stepper.answer(&s, t_rx, &tuner.mailbox);
         let _ = ports.command.send_copy(cmd);
         let _ = ports.notifier.notify();
         // The state events of samples taken without blocking, consumed once the answer is out.
         afc_ipc::consume_events(&ports.listener);
-        snapshots.store(s.seq, &stepper.ctrl);
+        snapshots.store(s.seq, &stepper.law.ctrl);
     }
     alloc_count::leave();
     let (loop_cpu_s, loop_wall_s) = if wall0 == 0 {
@@ -449,12 +462,13 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     };
     let restored = snapshots.restored;
     snapshots.finish();
+    tuner.finish();
     let report = ControllerReport {
         pid: std::process::id(),
         steps: stepper.steps,
         restored_from_snapshot: restored,
         first_seq: stepper.first_seq,
-        last_seq: stepper.last_seq,
+        last_seq: stepper.law.last_seq,
         gaps: stepper.gaps,
         gap_list: stepper.gap_list,
         compute: stepper.compute.stats(),

@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use afc_config::Config;
 use afc_ipc::fields::{self, Described};
-use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
+use afc_ipc::{CommandSample, ControllerStart, HalStatus, ParamChange, ServiceSettings, StateSample};
 use afc_report::{LoggerReport, TopicCount};
 use afc_rt::signals;
 use anyhow::{Context, Result};
@@ -56,7 +56,11 @@ struct LogFiles {
     encoding: afc_mcap::Encoding,
     min_free: u64,
     writer: Option<afc_mcap::Writer>,
-    channels: [u16; 3],
+    channels: [u16; 5],
+    /// The run's metadata, written at the start of every file.
+    metadata: std::collections::BTreeMap<String, String>,
+    /// Files this logger has started before the current one.
+    opened_files: u32,
     opened: std::time::Instant,
     next_index: u32,
     files: Vec<PathBuf>,
@@ -76,7 +80,12 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
 }
 
 impl LogFiles {
-    fn open(dir: &std::path::Path, stem: &str, rt: &afc_config::RuntimeConfig) -> Result<LogFiles> {
+    fn open(
+        dir: &std::path::Path,
+        stem: &str,
+        rt: &afc_config::RuntimeConfig,
+        metadata: std::collections::BTreeMap<String, String>,
+    ) -> Result<LogFiles> {
         let mut l = LogFiles {
             dir: dir.into(),
             stem: stem.into(),
@@ -90,7 +99,9 @@ impl LogFiles {
             },
             min_free: rt.min_free_bytes,
             writer: None,
-            channels: [0; 3],
+            channels: [0; 5],
+            metadata,
+            opened_files: 0,
             opened: std::time::Instant::now(),
             next_index: 0,
             files: Vec::new(),
@@ -134,7 +145,16 @@ impl LogFiles {
             w.add_channel::<StateSample>("/state")?,
             w.add_channel::<CommandSample>("/command")?,
             w.add_channel::<HalStatus>("/hal_status")?,
+            w.add_channel::<ControllerStart>("/controller_start")?,
+            w.add_channel::<ParamChange>("/param_change")?,
         ];
+        // What replay needs besides the messages: the configuration, the build, and where this
+        // file stands among the logger's files (a file of a rotation is not the whole run).
+        let mut meta = self.metadata.clone();
+        meta.insert("logger_file_index".into(), self.opened_files.to_string());
+        meta.insert("logger_pid".into(), std::process::id().to_string());
+        w.write_metadata(RUN_METADATA, meta)?;
+        self.opened_files += 1;
         self.writer = Some(w);
         self.opened = std::time::Instant::now();
         self.files.push(path);
@@ -264,9 +284,31 @@ impl<T: afc_ipc::Payload> Topic<T> {
     }
 }
 
+/// The name of the metadata record with the run's configuration and build.
+pub const RUN_METADATA: &str = "afc.run";
+/// The version of what replay finds in a log (`format` in [`RUN_METADATA`]).
+pub const REPLAY_FORMAT: &str = "afc-replay-1";
+
+/// The run's metadata: the configuration's text (validated: the logger refuses one that is
+/// not) and fingerprint, the build, the deployment.
+fn run_metadata(path: &std::path::Path, text: &str, cfg: &Config) -> std::collections::BTreeMap<String, String> {
+    let mut m = std::collections::BTreeMap::new();
+    m.insert("format".into(), REPLAY_FORMAT.into());
+    m.insert("build_id".into(), afc_ipc::build_id().map_or_else(|| "unknown".into(), |b| format!("{b:016x}")));
+    m.insert("afc_version".into(), env!("CARGO_PKG_VERSION").into());
+    m.insert("config_path".into(), path.display().to_string());
+    m.insert("config_toml".into(), text.into());
+    m.insert("config_hash".into(), format!("{:016x}", afc_ipc::text_hash(text.as_bytes())));
+    m.insert("deployment".into(), cfg.runtime.deployment.clone());
+    m.insert("sample_period".into(), format!("{}", cfg.run.sample_period));
+    m
+}
+
 pub fn run(args: LoggerArgs) -> Result<()> {
     signals::install();
-    let cfg = Config::load(&args.role.config)?;
+    let text = std::fs::read_to_string(&args.role.config)
+        .with_context(|| format!("reading {}", args.role.config.display()))?;
+    let cfg = Config::parse(&text, &args.role.config)?;
     let rt = &cfg.runtime;
     let dir = &args.role.out;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -315,7 +357,28 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         time: |s, times| times.get(s.seq),
         keeps_time: false,
     };
-    let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt)?) } else { None };
+    let mut starts = Topic::<ControllerStart> {
+        sub: services.controller_start.subscriber_builder().buffer_size(16).create().context("start subscriber")?,
+        channel: 3,
+        count: TopicCount::default(),
+        csv: None,
+        index: |_| 0,
+        seq: |_| 0,
+        time: |s, _| Some(s.t_mono_ns),
+        keeps_time: false,
+    };
+    let mut changes = Topic::<ParamChange> {
+        sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
+        channel: 4,
+        count: TopicCount::default(),
+        csv: None,
+        index: |c| c.index,
+        seq: |c| c.seq,
+        time: |c, _| Some(c.t_mono_ns),
+        keeps_time: false,
+    };
+    let meta = run_metadata(&args.role.config, &text, &cfg);
+    let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt, meta)?) } else { None };
 
     let offset = realtime_offset_ns();
     let mut buf = String::with_capacity(1024);
@@ -327,6 +390,8 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= status.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         if signals::stop_requested() {
             // Drain what is still queued, then stop.
             if !any {

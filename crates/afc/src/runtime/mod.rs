@@ -7,9 +7,11 @@
 pub mod controller;
 pub mod hal;
 pub mod identify;
+pub mod law;
 pub mod logger;
 pub mod policy;
 pub mod run;
+pub mod tune;
 pub mod vdrive;
 
 use std::io::Write;

@@ -341,7 +341,12 @@ fn prepare(out: &Path, rt: &RuntimeConfig) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     for e in std::fs::read_dir(out)?.flatten() {
         let n = e.file_name().to_string_lossy().into_owned();
-        if n.ends_with("-report.json") || n.starts_with("controller-report") || n.starts_with("logger-report") {
+        // The parameter changes of an earlier run are not this run's (its cycles start at 0).
+        if n.ends_with("-report.json")
+            || n.starts_with("controller-report")
+            || n.starts_with("logger-report")
+            || n == super::tune::CHANGES_FILE
+        {
             let _ = std::fs::remove_file(e.path());
         }
     }

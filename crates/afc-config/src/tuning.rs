@@ -1,0 +1,206 @@
+//! `[tuning]`: what `afc set` may change while a deployment runs, and by how much. Every key
+//! has a range and a largest step per change; the defaults are relative to the file's own
+//! values (a tenth to ten times a gain, a step of at most the configured value; an amplitude
+//! within twice the configured one, a period within a tenth to ten times it).
+
+use afcmac::{AfcmacParams, Compensation, Signal};
+use serde::Deserialize;
+
+use crate::ConfigError;
+
+/// The raw `[tuning.KEY]` table: each entry optional.
+#[derive(Debug, Deserialize, Default, Clone, Copy)]
+#[serde(deny_unknown_fields)]
+pub struct RawLimit {
+    pub min: Option<f64>,
+    pub max: Option<f64>,
+    pub max_step: Option<f64>,
+}
+
+/// `[tuning]` as the file has it.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawTuning {
+    pub enabled: bool,
+    pub max_changes: usize,
+    pub apply_timeout: f64,
+    pub gamma1: RawLimit,
+    pub gamma2: RawLimit,
+    pub sigma1: RawLimit,
+    pub sigma2: RawLimit,
+    pub beta: RawLimit,
+    pub ref_amplitude: RawLimit,
+    pub ref_period: RawLimit,
+}
+
+impl Default for RawTuning {
+    fn default() -> Self {
+        RawTuning {
+            enabled: true,
+            max_changes: 1024,
+            apply_timeout: 1.0,
+            gamma1: RawLimit::default(),
+            gamma2: RawLimit::default(),
+            sigma1: RawLimit::default(),
+            sigma2: RawLimit::default(),
+            beta: RawLimit::default(),
+            ref_amplitude: RawLimit::default(),
+            ref_period: RawLimit::default(),
+        }
+    }
+}
+
+/// A key's range and largest step per change.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyLimit {
+    pub min: f64,
+    pub max: f64,
+    pub max_step: f64,
+}
+
+/// The reference as a live change sees it: `offset + amplitude * shape(t / period)`, the shape
+/// 1 (constant), 1 for the first `duty` of each period and 0 after (square), or
+/// `sin(2 pi t / period + phase)` (sine). `None` for a step or piecewise reference, which
+/// cannot be changed live.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveReference {
+    /// `afc_ipc::ref_kind` code: 0 constant, 1 square, 2 sine.
+    pub kind: u32,
+    pub amplitude: f64,
+    /// s; 0 for a constant reference configured without one.
+    pub period: f64,
+    pub offset: f64,
+    pub duty: f64,
+    pub phase: f64,
+}
+
+impl LiveReference {
+    /// The configured signal in these terms.
+    pub fn of(signal: &Signal) -> Option<LiveReference> {
+        let base = LiveReference { kind: 0, amplitude: 0.0, period: 0.0, offset: 0.0, duty: 0.5, phase: 0.0 };
+        match *signal {
+            Signal::Constant { value } => Some(LiveReference { amplitude: value, ..base }),
+            Signal::Square { period, low, high, duty } => {
+                Some(LiveReference { kind: 1, amplitude: high - low, period, offset: low, duty, ..base })
+            }
+            Signal::Sine { amplitude, frequency, phase, offset } => {
+                Some(LiveReference { kind: 2, amplitude, period: 1.0 / frequency, offset, phase, ..base })
+            }
+            Signal::Step { .. } | Signal::Piecewise { .. } => None,
+        }
+    }
+
+    /// The signal of kind `kind` with `amplitude` and `period` and this one's offset, duty and
+    /// phase (`None` for an unknown kind, or a periodic kind without a period > 0).
+    pub fn signal(&self, kind: u32, amplitude: f64, period: f64) -> Option<Signal> {
+        let periodic = period.is_finite() && period > 0.0;
+        match kind {
+            0 => Some(Signal::Constant { value: self.offset + amplitude }),
+            1 if periodic => {
+                Some(Signal::Square { period, low: self.offset, high: self.offset + amplitude, duty: self.duty })
+            }
+            2 if periodic => {
+                Some(Signal::Sine { amplitude, frequency: 1.0 / period, phase: self.phase, offset: self.offset })
+            }
+            _ => None,
+        }
+    }
+}
+
+/// `[tuning]`, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TuningConfig {
+    /// The controller serves `afc/D/tune`.
+    pub enabled: bool,
+    /// Changes one run may take (room reserved before the loop).
+    pub max_changes: usize,
+    /// s the service waits for a cycle to take a change before it answers "not applied".
+    pub apply_timeout: f64,
+    pub gamma1: KeyLimit,
+    pub gamma2: KeyLimit,
+    /// `None` for a switching (Theorem 1) controller, which has no sigma1, sigma2 or beta.
+    pub sigma1: Option<KeyLimit>,
+    pub sigma2: Option<KeyLimit>,
+    pub beta: Option<KeyLimit>,
+    /// `None` where the reference is a step or piecewise signal (no live reference changes).
+    pub reference: Option<LiveReference>,
+    pub ref_amplitude: Option<KeyLimit>,
+    pub ref_period: Option<KeyLimit>,
+}
+
+fn limit(
+    key: &str,
+    raw: RawLimit,
+    default: KeyLimit,
+    err: &impl Fn(&str, String) -> ConfigError,
+) -> Result<KeyLimit, ConfigError> {
+    let l = KeyLimit {
+        min: raw.min.unwrap_or(default.min),
+        max: raw.max.unwrap_or(default.max),
+        max_step: raw.max_step.unwrap_or(default.max_step),
+    };
+    if !(l.min.is_finite() && l.max.is_finite() && l.min <= l.max) {
+        return Err(err(&format!("tuning.{key}"), format!("needs finite min <= max, got [{}, {}]", l.min, l.max)));
+    }
+    if !(l.max_step.is_finite() && l.max_step > 0.0) {
+        return Err(err(&format!("tuning.{key}.max_step"), format!("must be > 0, got {}", l.max_step)));
+    }
+    Ok(l)
+}
+
+/// A gain's default: a tenth to ten times it, steps of at most itself.
+fn relative(v: f64) -> KeyLimit {
+    KeyLimit { min: v / 10.0, max: v * 10.0, max_step: v }
+}
+
+pub(crate) fn validate(
+    raw: &RawTuning,
+    params: &AfcmacParams,
+    signal: &Signal,
+    err: impl Fn(&str, String) -> ConfigError,
+) -> Result<TuningConfig, ConfigError> {
+    if !(raw.apply_timeout.is_finite() && raw.apply_timeout > 0.0) {
+        return Err(err("tuning.apply_timeout", format!("must be > 0 s, got {}", raw.apply_timeout)));
+    }
+    if raw.max_changes == 0 || raw.max_changes > 1 << 20 {
+        return Err(err("tuning.max_changes", format!("must be in 1..=1048576, got {}", raw.max_changes)));
+    }
+    let positive = |key: &str, l: KeyLimit| {
+        if l.min > 0.0 { Ok(l) } else { Err(err(&format!("tuning.{key}.min"), format!("must be > 0, got {}", l.min))) }
+    };
+    let gamma1 = positive("gamma1", limit("gamma1", raw.gamma1, relative(params.gamma1), &err)?)?;
+    let gamma2 = positive("gamma2", limit("gamma2", raw.gamma2, relative(params.gamma2), &err)?)?;
+    let (sigma1, sigma2, beta) = match params.compensation {
+        Compensation::Smooth { sigma1, sigma2, beta } => (
+            Some(positive("sigma1", limit("sigma1", raw.sigma1, relative(sigma1), &err)?)?),
+            Some(positive("sigma2", limit("sigma2", raw.sigma2, relative(sigma2), &err)?)?),
+            Some(positive("beta", limit("beta", raw.beta, relative(beta), &err)?)?),
+        ),
+        Compensation::Switching => (None, None, None),
+    };
+    let reference = LiveReference::of(signal);
+    let (ref_amplitude, ref_period) = match reference {
+        Some(r) => {
+            let a = if r.amplitude == 0.0 { 1.0 } else { r.amplitude.abs() };
+            let amp =
+                limit("ref_amplitude", raw.ref_amplitude, KeyLimit { min: -2.0 * a, max: 2.0 * a, max_step: a }, &err)?;
+            let p = if r.period > 0.0 { r.period } else { 1.0 };
+            let period = positive("ref_period", limit("ref_period", raw.ref_period, relative(p), &err)?)?;
+            (Some(amp), Some(period))
+        }
+        None => (None, None),
+    };
+    Ok(TuningConfig {
+        enabled: raw.enabled,
+        max_changes: raw.max_changes,
+        apply_timeout: raw.apply_timeout,
+        gamma1,
+        gamma2,
+        sigma1,
+        sigma2,
+        beta,
+        reference,
+        ref_amplitude,
+        ref_period,
+    })
+}

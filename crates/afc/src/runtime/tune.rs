@@ -1,0 +1,547 @@
+//! Live tuning: the controller's side of the deployment's tuning service (`afc/D/tune`), the
+//! run's list of changes, and `afc set`.
+//!
+//! A tuning thread of the controller process (not the real-time one) serves the requests: it
+//! checks each (the requester's user, every key's range and largest step, Theorem 2's condition
+//! for sigma1 and sigma2, the room left) and refuses, saying why, what does not pass; nothing
+//! changes then. A change that passes goes into a [`Mailbox`] of atomics, which the control loop
+//! looks at once per cycle, before it answers a state: it applies the change between two steps
+//! (no allocation, no lock, no system call) and notes the cycle. The tuning thread then
+//! publishes the change for the log, writes the run's change list (`param-changes.json` in the
+//! run directory, from which a restarted controller rejoins the same parameters and reference
+//! trajectory) and answers with the cycle it took effect in.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use afc_config::{Config, KeyLimit};
+use afc_ipc::{MAX_SET_KEYS, ParamChange, SetRequest, SetResponse, param_keys, ref_kind, set_status};
+use anyhow::{Context, Result, bail};
+
+/// The run's list of changes, in the run directory.
+pub const CHANGES_FILE: &str = "param-changes.json";
+
+const EMPTY: u32 = 0;
+const PENDING: u32 = 1;
+const APPLIED: u32 = 2;
+const FAILED: u32 = 3;
+const CLAIMED: u32 = 4;
+
+/// One change on its way from the tuning thread to the control loop, in atomics.
+#[derive(Debug)]
+pub struct Mailbox {
+    state: AtomicU32,
+    /// keys, index, requester uid, reference kind, then the seven values as bits.
+    words: [AtomicU64; 11],
+    /// The cycle it took effect in.
+    applied_seq: AtomicU64,
+    applied_t: AtomicU64,
+}
+
+impl Mailbox {
+    pub fn new() -> Mailbox {
+        Mailbox {
+            state: AtomicU32::new(EMPTY),
+            words: core::array::from_fn(|_| AtomicU64::new(0)),
+            applied_seq: AtomicU64::new(0),
+            applied_t: AtomicU64::new(0),
+        }
+    }
+
+    fn offer(&self, c: &ParamChange) {
+        let v = [
+            u64::from(c.keys),
+            c.index,
+            u64::from(c.requester_uid),
+            u64::from(c.ref_kind),
+            c.gamma1.to_bits(),
+            c.gamma2.to_bits(),
+            c.sigma1.to_bits(),
+            c.sigma2.to_bits(),
+            c.beta.to_bits(),
+            c.ref_amplitude.to_bits(),
+            c.ref_period.to_bits(),
+        ];
+        for (a, v) in self.words.iter().zip(v) {
+            a.store(v, Ordering::Relaxed);
+        }
+        self.state.store(PENDING, Ordering::Release);
+    }
+
+    /// From the loop, before it answers cycle `seq`: the change waiting, if any, claimed so that
+    /// the tuning thread can no longer withdraw it (atomics only). Apply it, then
+    /// [`Mailbox::finish`].
+    pub fn take(&self, seq: u64) -> Option<ParamChange> {
+        if self.state.load(Ordering::Acquire) != PENDING
+            || self.state.compare_exchange(PENDING, CLAIMED, Ordering::AcqRel, Ordering::Acquire).is_err()
+        {
+            return None;
+        }
+        let w: [u64; 11] = core::array::from_fn(|i| self.words[i].load(Ordering::Relaxed));
+        let f = f64::from_bits;
+        Some(ParamChange {
+            keys: w[0] as u32,
+            seq,
+            index: w[1],
+            session: u64::from(std::process::id()),
+            requester_uid: w[2] as u32,
+            ref_kind: w[3] as u32,
+            gamma1: f(w[4]),
+            gamma2: f(w[5]),
+            sigma1: f(w[6]),
+            sigma2: f(w[7]),
+            beta: f(w[8]),
+            ref_amplitude: f(w[9]),
+            ref_period: f(w[10]),
+            ..ParamChange::default()
+        })
+    }
+
+    /// Marks the claimed change applied at `seq` (or failed).
+    pub fn finish(&self, seq: u64, t_mono_ns: u64, applied: bool) {
+        self.applied_seq.store(seq, Ordering::Relaxed);
+        self.applied_t.store(t_mono_ns, Ordering::Relaxed);
+        self.state.store(if applied { APPLIED } else { FAILED }, Ordering::Release);
+    }
+
+    /// Waits (from the tuning thread) until the loop has taken the change or `timeout` has
+    /// passed, when it is withdrawn: `Some((cycle, time, applied))`, or `None` if withdrawn.
+    fn wait(&self, timeout: Duration, stop: &AtomicBool) -> Option<(u64, u64, bool)> {
+        let until = Instant::now() + timeout;
+        loop {
+            let st = self.state.load(Ordering::Acquire);
+            if st == APPLIED || st == FAILED {
+                break;
+            }
+            let late = Instant::now() >= until;
+            if st == PENDING
+                && (late || stop.load(Ordering::Relaxed))
+                && self.state.compare_exchange(PENDING, EMPTY, Ordering::AcqRel, Ordering::Acquire).is_ok()
+            {
+                return None;
+            }
+            // Claimed by the loop, which finishes it within the cycle; unless the loop has ended.
+            if st == CLAIMED && late && stop.load(Ordering::Relaxed) {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        let applied = self.state.load(Ordering::Acquire) == APPLIED;
+        let r = (self.applied_seq.load(Ordering::Relaxed), self.applied_t.load(Ordering::Relaxed), applied);
+        self.state.store(EMPTY, Ordering::Release);
+        Some(r)
+    }
+}
+
+impl Default for Mailbox {
+    fn default() -> Self {
+        Mailbox::new()
+    }
+}
+
+/// A change as a JSON object (the payload's field table: the log's JSON form).
+pub fn change_to_json(c: &ParamChange) -> String {
+    afc_ipc::fields::to_json(c)
+}
+
+/// A change from its JSON object (the change list, a JSON-encoded log).
+pub fn change_from_json(v: &serde_json::Value) -> Option<ParamChange> {
+    let u = |k: &str| v.get(k).and_then(serde_json::Value::as_u64);
+    let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+    Some(ParamChange {
+        seq: u("seq")?,
+        index: u("index")?,
+        keys: u("keys")? as u32,
+        session: u("session")?,
+        requester_uid: u("requester_uid")? as u32,
+        ref_kind: u("ref_kind")? as u32,
+        gamma1: f("gamma1")?,
+        gamma2: f("gamma2")?,
+        sigma1: f("sigma1")?,
+        sigma2: f("sigma2")?,
+        beta: f("beta")?,
+        ref_amplitude: f("ref_amplitude")?,
+        ref_period: f("ref_period")?,
+        t_mono_ns: u("t_mono_ns")?,
+        ..ParamChange::default()
+    })
+}
+
+/// The run's change list in `dir` (empty where there is none); an unreadable one is an error.
+pub fn load_changes(dir: &Path) -> Result<Vec<ParamChange>> {
+    let path = dir.join(CHANGES_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let list: Vec<serde_json::Value> =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a list of changes", path.display()))?;
+    let mut out = Vec::new();
+    for (i, v) in list.iter().enumerate() {
+        let c = change_from_json(v).with_context(|| format!("{}: change {i} is incomplete", path.display()))?;
+        if c.index != i as u64 || out.last().is_some_and(|l: &ParamChange| l.seq > c.seq) {
+            bail!("{}: change {i} is out of order", path.display());
+        }
+        out.push(c);
+    }
+    Ok(out)
+}
+
+fn write_changes(dir: &Path, list: &[ParamChange]) -> std::io::Result<()> {
+    let text = format!("[{}]\n", list.iter().map(change_to_json).collect::<Vec<_>>().join(",\n"));
+    let path = dir.join(CHANGES_FILE);
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, &path)
+}
+
+/// The parameter set of a config (what is in effect before any change).
+pub fn initial_params(cfg: &Config) -> ParamChange {
+    let g = cfg.build_controller().gains();
+    let r = cfg.tuning.reference;
+    ParamChange {
+        gamma1: g.gamma1,
+        gamma2: g.gamma2,
+        sigma1: g.sigma1,
+        sigma2: g.sigma2,
+        beta: g.beta,
+        ref_kind: r.map_or(0, |r| r.kind),
+        ref_amplitude: r.map_or(0.0, |r| r.amplitude),
+        ref_period: r.map_or(0.0, |r| r.period),
+        ..ParamChange::default()
+    }
+}
+
+fn key_name(key: u32) -> &'static str {
+    param_keys::ALL.iter().position(|k| *k == key).map_or("?", |i| param_keys::NAMES[i])
+}
+
+/// Checks a request against the parameters in effect: the new parameter set, or why not.
+pub fn check_request(
+    cfg: &Config,
+    ctrl: &afcmac::Afcmac,
+    current: &ParamChange,
+    req: &SetRequest,
+    my_uid: u32,
+) -> Result<ParamChange, String> {
+    let t = &cfg.tuning;
+    if req.version != afc_ipc::PROTOCOL_VERSION {
+        return Err(format!("protocol version {} (this controller speaks {})", req.version, afc_ipc::PROTOCOL_VERSION));
+    }
+    if req.uid != my_uid {
+        return Err(format!("requester uid {} is not the deployment's user (uid {my_uid})", req.uid));
+    }
+    if !t.enabled {
+        return Err("live tuning is off for this deployment (tuning.enabled = false)".into());
+    }
+    let n = req.count as usize;
+    if n == 0 || n > MAX_SET_KEYS {
+        return Err(format!("a request sets 1 to {MAX_SET_KEYS} keys, this one {n}"));
+    }
+    let mut next = *current;
+    next.keys = 0;
+    next.requester_uid = req.uid;
+    for i in 0..n {
+        let (key, v) = (req.keys[i], req.values[i]);
+        if !param_keys::ALL.contains(&key) {
+            return Err(format!("unknown key code {key:#x}"));
+        }
+        if next.keys & key != 0 {
+            return Err(format!("{} is set twice", key_name(key)));
+        }
+        next.keys |= key;
+        if !v.is_finite() {
+            return Err(format!("{} must be a finite number, got {v}", key_name(key)));
+        }
+        let limited = |l: Option<KeyLimit>, old: f64, why_none: &str| -> Result<f64, String> {
+            let l = l.ok_or_else(|| format!("{}: {why_none}", key_name(key)))?;
+            if v < l.min || v > l.max {
+                return Err(format!(
+                    "{} = {v} is outside its range [{}, {}] (tuning.{})",
+                    key_name(key),
+                    l.min,
+                    l.max,
+                    key_name(key).replace("reference.", "ref_")
+                ));
+            }
+            if (v - old).abs() > l.max_step {
+                return Err(format!(
+                    "{}: a step of {} from {old} to {v} is more than its largest step per change, {} (tuning.{}.max_step)",
+                    key_name(key),
+                    (v - old).abs(),
+                    l.max_step,
+                    key_name(key).replace("reference.", "ref_")
+                ));
+            }
+            Ok(v)
+        };
+        let switching = "a Theorem 1 (switching) controller has none";
+        let fixed_ref = "the configured reference is a step or piecewise signal, which cannot be changed live";
+        match key {
+            param_keys::GAMMA1 => next.gamma1 = limited(Some(t.gamma1), current.gamma1, "")?,
+            param_keys::GAMMA2 => next.gamma2 = limited(Some(t.gamma2), current.gamma2, "")?,
+            param_keys::SIGMA1 => next.sigma1 = limited(t.sigma1, current.sigma1, switching)?,
+            param_keys::SIGMA2 => next.sigma2 = limited(t.sigma2, current.sigma2, switching)?,
+            param_keys::BETA => next.beta = limited(t.beta, current.beta, switching)?,
+            param_keys::REF_AMPLITUDE => {
+                next.ref_amplitude = limited(t.ref_amplitude, current.ref_amplitude, fixed_ref)?
+            }
+            param_keys::REF_PERIOD => next.ref_period = limited(t.ref_period, current.ref_period, fixed_ref)?,
+            _ => {
+                if t.reference.is_none() {
+                    return Err(format!("reference.kind: {fixed_ref}"));
+                }
+                if v.fract() != 0.0 || !(0.0..ref_kind::NAMES.len() as f64).contains(&v) {
+                    return Err(format!("reference.kind must be one of {:?}", ref_kind::NAMES));
+                }
+                next.ref_kind = v as u32;
+            }
+        }
+    }
+    if next.ref_kind != ref_kind::CONSTANT && !(next.ref_period > 0.0) {
+        return Err(format!(
+            "a {} reference needs a period > 0 (set reference.period too)",
+            ref_kind::NAMES[next.ref_kind as usize]
+        ));
+    }
+    let gains = afcmac::Gains {
+        gamma1: next.gamma1,
+        gamma2: next.gamma2,
+        sigma1: next.sigma1,
+        sigma2: next.sigma2,
+        beta: next.beta,
+    };
+    ctrl.check_gains(&gains).map_err(|e| e.to_string())?;
+    let live = cfg.tuning.reference;
+    let reference_keys = param_keys::REF_KIND | param_keys::REF_AMPLITUDE | param_keys::REF_PERIOD;
+    if next.keys & reference_keys != 0
+        && live.and_then(|l| l.signal(next.ref_kind, next.ref_amplitude, next.ref_period)).is_none()
+    {
+        return Err("the reference this change asks for is not valid".into());
+    }
+    Ok(next)
+}
+
+/// The tuning thread: serves `afc/D/tune` until `stop`.
+pub struct Tuner {
+    pub mailbox: Arc<Mailbox>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// What the tuning thread starts from.
+pub struct TunerStart {
+    pub cfg: Config,
+    pub ctrl: afcmac::Afcmac,
+    pub out: PathBuf,
+    /// The run's changes so far (loaded at start).
+    pub changes: Vec<ParamChange>,
+}
+
+impl Tuner {
+    /// Starts the tuning thread (and its iceoryx2 node and ports) where `[tuning]` enables it.
+    pub fn start(s: TunerStart) -> Result<Tuner> {
+        let mailbox = Arc::new(Mailbox::new());
+        let stop = Arc::new(AtomicBool::new(false));
+        if !s.cfg.tuning.enabled {
+            return Ok(Tuner { mailbox, stop, thread: None });
+        }
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+        let (mb, st) = (mailbox.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("afc-tune".into())
+            .spawn(move || serve(s, &mb, &st, ready_tx))
+            .context("starting the tuning thread")?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(Tuner { mailbox, stop, thread: Some(thread) }),
+            Ok(Err(e)) => bail!("the tuning service: {e}"),
+            Err(_) => bail!("the tuning thread ended before it was ready"),
+        }
+    }
+
+    pub fn finish(mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn serve(s: TunerStart, mailbox: &Mailbox, stop: &AtomicBool, ready: std::sync::mpsc::Sender<Result<(), String>>) {
+    let d = s.cfg.runtime.deployment.clone();
+    let ports = (|| -> Result<_, String> {
+        let node = afc_ipc::node(&d, "controller-tune").map_err(|e| e.to_string())?;
+        let tune = afc_ipc::open_tuning(&node, &d).map_err(|e| e.to_string())?;
+        let server = tune.server_builder().create().map_err(|e| format!("tuning server: {e:?}"))?;
+        let services =
+            afc_ipc::open_services(&node, &d, afc_ipc::ServiceSettings { max_buffer: s.cfg.runtime.logger_buffer })
+                .map_err(|e| e.to_string())?;
+        let log = services.param_change.publisher_builder().create().map_err(|e| format!("change publisher: {e:?}"))?;
+        Ok((node, tune, server, services, log))
+    })();
+    let (_node, _tune, server, _services, log) = match ports {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return;
+        }
+    };
+    let my_uid = afc_ipc::effective_uid();
+    let mut changes = s.changes;
+    let mut current = changes.last().copied().unwrap_or_else(|| initial_params(&s.cfg));
+    let timeout = Duration::from_secs_f64(s.cfg.tuning.apply_timeout);
+    while !stop.load(Ordering::Relaxed) {
+        let active = match server.receive() {
+            Ok(Some(a)) => a,
+            Ok(None) | Err(_) => {
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+        };
+        let req = *active.payload();
+        let answer = match check_request(&s.cfg, &s.ctrl, &current, &req, my_uid) {
+            Err(why) => SetResponse::refused(set_status::REFUSED, &why),
+            Ok(_) if changes.len() >= s.cfg.tuning.max_changes => SetResponse::refused(
+                set_status::REFUSED,
+                &format!("the run has taken its {} changes (tuning.max_changes)", s.cfg.tuning.max_changes),
+            ),
+            Ok(mut next) => {
+                next.index = changes.len() as u64;
+                mailbox.offer(&next);
+                match mailbox.wait(timeout, stop) {
+                    None => SetResponse::refused(
+                        set_status::NOT_APPLIED,
+                        &format!(
+                            "no cycle ran within {} s (is the HAL running?): nothing changed",
+                            timeout.as_secs_f64()
+                        ),
+                    ),
+                    Some((_, _, false)) => SetResponse::refused(
+                        set_status::REFUSED,
+                        "the control loop could not apply it: nothing changed",
+                    ),
+                    Some((cycle, t, true)) => {
+                        next.seq = cycle;
+                        next.t_mono_ns = t;
+                        next.session = u64::from(std::process::id());
+                        // The log first, then the run's list (a restarted controller's), then the answer.
+                        let _ = log.send_copy(next);
+                        changes.push(next);
+                        current = next;
+                        if let Err(e) = write_changes(&s.out, &changes) {
+                            eprintln!("afc controller: warning: the change list could not be written: {e}");
+                        }
+                        SetResponse { status: set_status::APPLIED, cycle, index: next.index, ..SetResponse::default() }
+                    }
+                }
+            }
+        };
+        let _ = active.send_copy(answer);
+    }
+}
+
+/// `afc set DEPLOYMENT KEY=VALUE...`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SetArgs {
+    /// The deployment (its `deployment.name`).
+    pub deployment: String,
+    /// gamma1, gamma2, sigma1, sigma2, beta, reference.kind (constant, square, sine),
+    /// reference.amplitude, reference.period.
+    #[arg(required = true, value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
+    /// Print the answer as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Test only: state this uid in the request instead of the process's own.
+    #[cfg(feature = "test-hooks")]
+    #[arg(long, hide = true)]
+    pub claim_uid: Option<u32>,
+}
+
+/// `KEY=VALUE` as a request entry.
+pub fn parse_entry(s: &str) -> Result<(u32, f64)> {
+    let (k, v) = s.split_once('=').with_context(|| format!("`{s}` is not KEY=VALUE"))?;
+    let (k, v) = (k.trim(), v.trim());
+    let i = param_keys::NAMES
+        .iter()
+        .position(|n| *n == k)
+        .with_context(|| format!("`{k}` cannot be set live: the keys are {:?}", param_keys::NAMES))?;
+    let key = param_keys::ALL[i];
+    let value = if key == param_keys::REF_KIND {
+        ref_kind::NAMES
+            .iter()
+            .position(|n| *n == v)
+            .with_context(|| format!("reference.kind = `{v}`: one of {:?}", ref_kind::NAMES))? as f64
+    } else {
+        v.parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .with_context(|| format!("{k} = `{v}` is not a finite number"))?
+    };
+    Ok((key, value))
+}
+
+/// `afc set`: exit status 0 applied, 1 refused or not applied.
+pub fn set(args: SetArgs) -> Result<bool> {
+    afc_config::check_deployment_name(&args.deployment).map_err(|e| anyhow::anyhow!("deployment name: {e}"))?;
+    if args.set.len() > MAX_SET_KEYS {
+        bail!("at most {MAX_SET_KEYS} keys in one change");
+    }
+    let mut req = SetRequest { uid: afc_ipc::effective_uid(), count: args.set.len() as u32, ..SetRequest::default() };
+    #[cfg(feature = "test-hooks")]
+    if let Some(u) = args.claim_uid {
+        req.uid = u;
+    }
+    for (i, s) in args.set.iter().enumerate() {
+        (req.keys[i], req.values[i]) = parse_entry(s)?;
+    }
+    let d = &args.deployment;
+    let node = afc_ipc::node(d, "set")?;
+    let Some(tune) = afc_ipc::open_existing_tuning(&node, d)? else {
+        bail!(
+            "deployment `{d}` serves no tuning service for this user (uid {}): it is not running, runs as another \
+             user (a deployment's services are its user's alone), or has tuning.enabled = false",
+            afc_ipc::effective_uid()
+        );
+    };
+    let client = tune.client_builder().create().map_err(|e| anyhow::anyhow!("tuning client: {e:?}"))?;
+    let pending = client.send_copy(req).map_err(|e| anyhow::anyhow!("sending the request: {e:?}"))?;
+    let until = Instant::now() + Duration::from_secs_f64(args.timeout);
+    let answer = loop {
+        if let Ok(Some(r)) = pending.receive() {
+            break *r;
+        }
+        if Instant::now() > until {
+            bail!(
+                "no answer from deployment `{d}` within {} s: whether it applied the change is unknown",
+                args.timeout
+            );
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    let applied = answer.status == set_status::APPLIED;
+    if args.json {
+        let v = serde_json::json!({
+            "applied": applied,
+            "status": match answer.status { set_status::APPLIED => "applied", set_status::REFUSED => "refused", _ => "not applied" },
+            "cycle": applied.then_some(answer.cycle),
+            "index": applied.then_some(answer.index),
+            "reason": (!applied).then(|| answer.reason()),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else if applied {
+        println!("afc set: applied at cycle {} (change {} of the run)", answer.cycle, answer.index);
+    } else {
+        eprintln!("afc set: refused, nothing changed: {}", answer.reason());
+    }
+    Ok(applied)
+}
