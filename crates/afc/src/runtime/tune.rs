@@ -505,8 +505,29 @@ pub fn set(args: SetArgs) -> Result<bool> {
         (req.keys[i], req.values[i]) = parse_entry(s)?;
     }
     let d = &args.deployment;
-    let node = afc_ipc::node(d, "set")?;
+    let me = afc_ipc::effective_uid();
+    let foreign = || {
+        use std::os::unix::fs::MetadataExt;
+        afc_ipc::shm_files(d)
+            .iter()
+            .find_map(|n| std::fs::metadata(Path::new("/dev/shm").join(n)).ok().map(|m| m.uid()).filter(|u| *u != me))
+    };
+    let node = match afc_ipc::node(d, "set") {
+        Ok(n) => n,
+        Err(e) => match foreign() {
+            Some(owner) => bail!(
+                "deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may change it \
+                 (its iceoryx2 files are that user's alone; iceoryx2: {e})"
+            ),
+            None => return Err(e.into()),
+        },
+    };
     let Some(tune) = afc_ipc::open_existing_tuning(&node, d)? else {
+        if let Some(owner) = foreign() {
+            bail!(
+                "deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may change it"
+            );
+        }
         bail!(
             "deployment `{d}` serves no tuning service for this user (uid {}): it is not running, runs as another \
              user (a deployment's services are its user's alone), or has tuning.enabled = false",

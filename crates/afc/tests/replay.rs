@@ -1,0 +1,357 @@
+//! Replay and live tuning through the real processes: `afc run` over real iceoryx2 services, its
+//! MCAP log re-run by `afc replay`, and `afc set` talking to the controller's tuning service,
+//! also from another user (the tests run as root and drop to uid 65534 with setpriv).
+//! Assertions come from the logs, the processes' reports and `afc replay`'s JSON, never from
+//! wall time.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Output};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use afc_report::RunSummary;
+use serde_json::Value;
+
+mod common;
+use common::{afc, pid_of, u};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn test_config(name: &str, extra: &str) -> (PathBuf, PathBuf, String) {
+    common::test_config("rp", "ex1-pendulum-thm2", name, &[], extra)
+}
+
+fn spawn_run(cfg: &Path, out: &Path, args: &[&str]) -> Child {
+    common::spawn_run(cfg, out, args, &[])
+}
+
+fn finish(child: Child) -> RunSummary {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "afc run failed: {stderr}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
+}
+
+fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
+    let t = Instant::now();
+    loop {
+        if let Some(p) = pid_of(role, cfg) {
+            return p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "no {role} process appeared");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Waits until the controller of `cfg` has answered a few hundred states (its tuning service is
+/// up before its loop starts; this makes a change land mid-run).
+fn wait_running(cfg: &Path) {
+    wait_for_pid("hal", cfg);
+    wait_for_pid("controller", cfg);
+    std::thread::sleep(Duration::from_millis(800));
+}
+
+/// `afc replay ARGS --json`: (exit code, the JSON result or null, stderr).
+fn replay(path: &Path, args: &[&str]) -> (i32, Value, String) {
+    let out = afc().arg("replay").arg(path).arg("--json").args(args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (out.status.code().unwrap_or(-1), v, stderr)
+}
+
+/// Replays `path`, requiring every command compared and equal; the JSON result.
+fn replay_equal(path: &Path, commands: u64) -> Value {
+    let (code, v, stderr) = replay(path, &[]);
+    assert_eq!(code, 0, "replay failed: {stderr} {v}");
+    assert_eq!(u(&v["divergent"]), 0, "{v}");
+    assert_eq!(u(&v["compared"]), commands, "not every command was compared: {v}");
+    assert!(v["first_divergence"].is_null());
+    v
+}
+
+fn set_output(deployment: &str, keys: &[&str], prefix: &[&str]) -> Output {
+    let exe = env!("CARGO_BIN_EXE_afc");
+    let mut cmd = if prefix.is_empty() {
+        std::process::Command::new(exe)
+    } else {
+        let mut c = std::process::Command::new(prefix[0]);
+        c.args(&prefix[1..]).arg(exe);
+        c
+    };
+    cmd.arg("set").arg(deployment).args(keys).arg("--json").output().unwrap()
+}
+
+/// `afc set DEPLOYMENT KEYS... --json`: (exit code, the JSON answer or null, stderr).
+fn set(deployment: &str, keys: &[&str]) -> (i32, Value, String) {
+    let out = set_output(deployment, keys, &[]);
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (out.status.code().unwrap_or(-1), v, String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+/// Applies a change and returns the cycle it took effect in.
+fn set_applied(deployment: &str, keys: &[&str]) -> u64 {
+    let (code, v, stderr) = set(deployment, keys);
+    assert_eq!(code, 0, "afc set {keys:?} failed: {stderr} {v}");
+    assert_eq!(v["applied"], true, "{v}");
+    u(&v["cycle"])
+}
+
+fn log_of(run: &RunSummary) -> PathBuf {
+    PathBuf::from(run.log_path.as_deref().expect("a log"))
+}
+
+/// The logged messages of `topic` in `log`, decoded.
+fn messages(log: &Path, topic: &str) -> Vec<Value> {
+    afc_mcap::read(&std::fs::read(log).unwrap())
+        .0
+        .into_iter()
+        .filter(|m| m.topic() == topic)
+        .map(|m| m.value().unwrap())
+        .collect()
+}
+
+fn commands_answered(run: &RunSummary) -> u64 {
+    run.controllers.iter().map(|c| c.steps).sum()
+}
+
+#[test]
+fn a_lockstep_run_replays_bit_for_bit_and_another_gain_diverges_where_it_first_acts() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("lock", "");
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "5"]));
+    assert_eq!(run.samples_lost, 0);
+    let v = replay_equal(&out, 5000);
+    assert_eq!(v["sessions"].as_array().unwrap().len(), 1);
+    assert!(v["cycles_per_s"].as_f64().unwrap() > 0.0);
+    // The same log with gamma1 changed: gamma1 acts through the weights' update, which moves
+    // them at the first step with e_s != 0; the command after it is the first to differ.
+    let cmds = messages(&log_of(&run), "/command");
+    let first_es = cmds.iter().position(|c| c["e_s"].as_f64().unwrap() != 0.0).expect("e_s never moved");
+    let (code, d, stderr) = replay(&out, &["--set", "controller.gamma1=31"]);
+    assert_eq!(code, 1, "a divergence exits 1: {stderr}");
+    let first = &d["first_divergence"];
+    assert_eq!(u(&first["cycle"]), first_es as u64 + 1, "{d}");
+    let fields: Vec<&str> = first["fields"].as_array().unwrap().iter().map(|f| f["field"].as_str().unwrap()).collect();
+    assert!(fields.contains(&"u") && fields.contains(&"u_fcmac"), "{fields:?}");
+    assert!(!fields.contains(&"yd") && !fields.contains(&"e"), "the reference does not depend on gamma1: {fields:?}");
+    assert!(u(&d["divergent"]) > 0 && u(&d["divergent"]) <= 5000 - first_es as u64 - 1);
+    // A key the configuration does not accept is an error naming it (exit 2: nothing compared).
+    let (code, _, stderr) = replay(&out, &["--set", "controller.gamma9=1"]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("gamma9"), "{stderr}");
+}
+
+#[test]
+fn a_real_time_run_with_misses_replays_bit_for_bit() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("miss", "");
+    // The controller stalls 5 periods before every 500th sample: the HAL misses, the controller
+    // answers late and then skips states (gaps in the cycles it answers).
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "4", "--inject-stall", "500:5"]));
+    assert!(run.deadline_misses > 0, "no misses");
+    assert!(run.controllers[0].gaps > 0, "the controller skipped no state");
+    assert_eq!(run.samples_lost, 0);
+    let v = replay_equal(&out, commands_answered(&run));
+    assert!(u(&v["compared"]) < run.cycles, "every cycle was answered: the misses were not real");
+}
+
+#[test]
+fn a_killed_and_restarted_controller_replays_bit_for_bit_from_its_snapshot() {
+    let _g = serial();
+    let (cfg, out, _) = test_config("kill", "[snapshot]\npath = \"adaptive-state.json\"\ninterval = 0.2\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "5"]);
+    wait_running(&cfg);
+    std::thread::sleep(Duration::from_millis(700));
+    common::kill(wait_for_pid("controller", &cfg), libc::SIGKILL);
+    let run = finish(child);
+    assert_eq!(run.processes["controller"].restarts, 1);
+    // The killed controller wrote no report; its commands are in the log.
+    let logged = messages(&log_of(&run), "/command").len() as u64;
+    let v = replay_equal(&out, logged);
+    let sessions = v["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), 2, "{v}");
+    assert!(sessions[0]["restored_from_snapshot"].is_null());
+    let snap = u(&sessions[1]["restored_from_snapshot"]);
+    assert!(snap > 0 && snap < u(&sessions[1]["first_cycle"]), "{v}");
+    assert_eq!(u(&sessions[1]["commands"]), run.controllers.iter().map(|c| c.steps).max().unwrap());
+}
+
+#[test]
+fn a_truncated_log_an_older_log_and_lost_samples_are_refused_with_what_is_missing() {
+    let _g = serial();
+    // Lost samples: a stopped logger overflows its small buffers.
+    let (cfg, out, _) = test_config("lost", "[ipc]\nlogger_buffer = 64\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "4"]);
+    wait_running(&cfg);
+    let logger = wait_for_pid("logger", &cfg);
+    common::kill(logger, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(600));
+    common::kill(logger, libc::SIGCONT);
+    let run = finish(child);
+    assert!(run.loggers[0].command.lost > 0, "the stop lost no command");
+    let (code, v, stderr) = replay(&out, &[]);
+    assert_eq!(code, 2, "{v}");
+    assert!(stderr.contains("the logger lost commands"), "{stderr}");
+
+    // A truncated log: a finished one cut in the middle of its chunks, as a killed logger leaves it.
+    let (cfg, out, _) = test_config("cut", "");
+    let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "3"]));
+    let bytes = std::fs::read(log_of(&run)).unwrap();
+    let cut_dir = out.join("cut");
+    std::fs::create_dir_all(&cut_dir).unwrap();
+    let cut = cut_dir.join("afc.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let (code, _, stderr) = replay(&cut, &[]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("is cut short") && stderr.contains("--partial"), "{stderr}");
+    // With --partial, the part that is there replays, and is equal.
+    let (code, v, stderr) = replay(&cut, &["--partial"]);
+    assert_eq!(code, 0, "{stderr}");
+    let n = u(&v["compared"]);
+    assert!(n > 0 && n < 3000 && u(&v["divergent"]) == 0, "{v}");
+
+    // An older log: one written without the run's metadata (the logger before replay).
+    let old = cut_dir.join("old.mcap");
+    let mut w = afc_mcap::Writer::create(&old, "afc logger", afc_mcap::Encoding::Protobuf, 10).unwrap();
+    let ch = w.add_channel::<afc_ipc::CommandSample>("/command").unwrap();
+    w.write(ch, 0, 1, 1, &afc_ipc::CommandSample::default()).unwrap();
+    w.finish().unwrap();
+    let (code, _, stderr) = replay(&old, &[]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("an older log") && stderr.contains("afc.run"), "{stderr}");
+
+    // A rotation whose first file was deleted (logger.keep_files).
+    let (cfg, out, _) = test_config("rot", "[logger]\nrotate_seconds = 1.0\nkeep_files = 2\n");
+    let run = finish(spawn_run(&cfg, &out, &["--duration", "4"]));
+    assert!(!out.join("afc-0000.mcap").exists() && run.log_paths.len() == 2, "{:?}", run.log_paths);
+    let (code, _, stderr) = replay(&out, &[]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("a part of the log is missing") && stderr.contains("rotated"), "{stderr}");
+}
+
+#[test]
+fn a_live_gain_change_in_lockstep_takes_effect_at_the_acknowledged_cycle() {
+    let _g = serial();
+    // In lockstep the loop runs as fast as the processes go and the logger, on a busy machine, can
+    // fall behind: a buffer of the whole run keeps every command (a publisher never waits for it).
+    let (cfg, out, deployment) = test_config("gain", "[ipc]\nlogger_buffer = 65536\n");
+    let child = spawn_run(&cfg, &out, &["--lockstep"]);
+    wait_running(&cfg);
+    let k = set_applied(&deployment, &["gamma1=35"]);
+    let run = finish(child);
+    assert!(k > 0 && k < 60000, "cycle {k}");
+    // Applied between two steps of the real-time thread without allocating.
+    assert_eq!(run.rt_allocations, 0, "allocation on a real-time path");
+    let log = log_of(&run);
+    let changes = messages(&log, "/param_change");
+    assert_eq!(changes.len(), 1);
+    assert_eq!(u(&changes[0]["seq"]), k);
+    assert_eq!(changes[0]["gamma1"].as_f64(), Some(35.0));
+    replay_equal(&out, 60000);
+    // The same run without the change: every command before k equal bit for bit (lockstep is a
+    // function of the configuration), and the change shows after it.
+    let (_, out2, _) = test_config("gain-base", "");
+    let base = finish(spawn_run(&cfg, &out2, &["--lockstep"]));
+    let (a, b) = (messages(&log, "/command"), messages(&log_of(&base), "/command"));
+    assert_eq!((a.len(), b.len()), (60000, 60000));
+    let bits = |c: &Value, f: &str| c[f].as_f64().map(f64::to_bits);
+    for i in 0..=k as usize {
+        for f in ["u", "u_fcmac", "u_r", "d_hat", "e", "e_s", "yd", "w_hat_norm"] {
+            assert_eq!(bits(&a[i], f), bits(&b[i], f), "cycle {i} {f} differs before the change at {k}");
+        }
+    }
+    let first =
+        (k as usize + 1..10000).find(|&i| bits(&a[i], "u") != bits(&b[i], "u")).expect("the change changed nothing");
+    assert_eq!(first, k as usize + 1, "gamma1 acts through the update of the change's own step");
+}
+
+#[test]
+fn refused_changes_say_why_and_change_nothing() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("refuse", "");
+    let child = spawn_run(&cfg, &out, &["--duration", "6"]);
+    wait_running(&cfg);
+    // Theorem 2: max(sigma1, 3/4 sigma2) must stay below lambda_min(Q)/lambda_max(P) = 0.5858.
+    let (code, v, _) = set(&deployment, &["sigma1=0.6"]);
+    assert_eq!(code, 1);
+    assert!(v["reason"].as_str().unwrap().contains("Theorem 2"), "{v}");
+    // A step beyond the key's largest step (gamma1 = 30: at most 30 a change).
+    let (code, v, _) = set(&deployment, &["gamma1=70"]);
+    assert_eq!(code, 1);
+    assert!(v["reason"].as_str().unwrap().contains("largest step"), "{v}");
+    // Out of range, and one bad key of two: nothing of the request is applied.
+    let (code, v, _) = set(&deployment, &["gamma1=40", "reference.amplitude=5"]);
+    assert_eq!(code, 1);
+    assert!(v["reason"].as_str().unwrap().contains("outside its range"), "{v}");
+    // Not a key, or not a number: refused before anything is sent.
+    let (code, _, stderr) = set(&deployment, &["controller.g=2"]);
+    assert_ne!(code, 0);
+    assert!(stderr.contains("cannot be set live"), "{stderr}");
+    // Another user: uid 65534 cannot reach the deployment's iceoryx2 files, which are root's.
+    let other =
+        set_output(&deployment, &["gamma1=40"], &["setpriv", "--reuid", "65534", "--regid", "65534", "--clear-groups"]);
+    let stderr = String::from_utf8_lossy(&other.stderr);
+    assert_eq!(other.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("only the deployment's user may change it"), "{stderr}");
+    // And a request that claims another uid is refused by the service itself.
+    let (code, v, _) = set(&deployment, &["gamma1=40", "--claim-uid", "65534"]);
+    assert_eq!(code, 1);
+    assert!(v["reason"].as_str().unwrap().contains("not the deployment's user"), "{v}");
+    let run = finish(child);
+    // Nothing changed: no change logged or listed, and every command is the configuration's
+    // (replay, with the configured gains and reference throughout, is equal bit for bit; a
+    // change applied anywhere would diverge from there on).
+    assert!(messages(&log_of(&run), "/param_change").is_empty());
+    assert!(!out.join("param-changes.json").exists());
+    let v = replay_equal(&out, commands_answered(&run));
+    assert_eq!(u(&v["changes"]), 0);
+}
+
+#[test]
+fn live_changes_in_real_time_replay_and_a_restarted_controller_rejoins_the_changed_reference() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("live", "[snapshot]\npath = \"adaptive-state.json\"\ninterval = 0.2\n");
+    let child = spawn_run(&cfg, &out, &["--duration", "6"]);
+    wait_running(&cfg);
+    let k1 = set_applied(&deployment, &["gamma1=45", "gamma2=0.06"]);
+    let k2 = set_applied(&deployment, &["reference.kind=sine", "reference.amplitude=1.5", "reference.period=4"]);
+    assert!(k2 > k1);
+    std::thread::sleep(Duration::from_millis(500));
+    common::kill(wait_for_pid("controller", &cfg), libc::SIGKILL);
+    let run = finish(child);
+    assert_eq!(run.processes["controller"].restarts, 1);
+    let log = log_of(&run);
+    let cmds = messages(&log, "/command");
+    let v = replay_equal(&out, cmds.len() as u64);
+    assert_eq!(u(&v["changes"]), 2);
+    let sessions = v["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), 2);
+    assert_eq!(u(&sessions[1]["changes_loaded"]), 2, "the restarted controller did not receive the changes: {v}");
+    // It rejoined the changed reference: its yd equals, bit for bit, that of a reference model
+    // given the same change at k2 (the sine), and not the configured square wave's.
+    let c = afc_config::Config::load(&cfg).unwrap();
+    let mut changed = c.build_reference();
+    changed.reserve_changes(1);
+    let live = c.tuning.reference.unwrap();
+    assert!(changed.change_signal(k2, live.signal(2, 1.5, 4.0).unwrap()));
+    let mut plain = c.build_reference();
+    let restarted = u(&sessions[1]["first_cycle"]);
+    let mut compared = 0;
+    for m in cmds.iter().filter(|m| u(&m["seq"]) >= restarted) {
+        let k = u(&m["seq"]);
+        changed.seek(k);
+        plain.seek(k);
+        assert_eq!(m["yd"].as_f64().map(f64::to_bits), Some(changed.derivatives()[0].to_bits()), "cycle {k}");
+        compared += 1;
+    }
+    assert!(compared > 500, "{compared}");
+    plain.seek(u(&cmds.last().unwrap()["seq"]));
+    assert_ne!(plain.derivatives()[0].to_bits(), changed.derivatives()[0].to_bits());
+    // The controllers' loops allocated nothing (the HAL's may, connecting to the restarted
+    // controller's publisher: iceoryx2 0.10's known limit, in ARCHITECTURE.md).
+    assert!(run.controllers.iter().all(|c| c.rt_allocations == 0), "{:?}", run.controllers);
+}
