@@ -40,7 +40,7 @@ pub struct File {
     #[serde(default)]
     pub identify: Identify,
     #[serde(default)]
-    pub tuning: crate::tuning::RawTuning,
+    pub tuning: Tuning,
 }
 
 /// `[identify]`: the experiment of `afc identify` (every key optional).
@@ -644,4 +644,46 @@ pub enum SaturationMode {
     #[default]
     Freeze,
     Project,
+}
+
+/// The raw `[tuning.KEY]` table: each entry optional.
+#[derive(Debug, Deserialize, Default, Clone, Copy)]
+#[serde(deny_unknown_fields)]
+pub struct TuningLimit {
+    pub min: Option<f64>,
+    pub max: Option<f64>,
+    pub max_step: Option<f64>,
+}
+
+/// `[tuning]` as the file has it.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Tuning {
+    pub enabled: bool,
+    pub max_changes: usize,
+    pub apply_timeout: f64,
+    pub gamma1: TuningLimit,
+    pub gamma2: TuningLimit,
+    pub sigma1: TuningLimit,
+    pub sigma2: TuningLimit,
+    pub beta: TuningLimit,
+    pub ref_amplitude: TuningLimit,
+    pub ref_period: TuningLimit,
+}
+
+impl Default for Tuning {
+    fn default() -> Self {
+        Tuning {
+            enabled: true,
+            max_changes: 1024,
+            apply_timeout: 1.0,
+            gamma1: TuningLimit::default(),
+            gamma2: TuningLimit::default(),
+            sigma1: TuningLimit::default(),
+            sigma2: TuningLimit::default(),
+            beta: TuningLimit::default(),
+            ref_amplitude: TuningLimit::default(),
+            ref_period: TuningLimit::default(),
+        }
+    }
 }

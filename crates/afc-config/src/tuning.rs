@@ -3,52 +3,9 @@
 //! values (a tenth to ten times a gain, a step of at most the configured value; an amplitude
 //! within twice the configured one, a period within a tenth to ten times it).
 
-use afcmac::{AfcmacParams, Compensation, Signal};
-use serde::Deserialize;
-
 use crate::ConfigError;
-
-/// The raw `[tuning.KEY]` table: each entry optional.
-#[derive(Debug, Deserialize, Default, Clone, Copy)]
-#[serde(deny_unknown_fields)]
-pub struct RawLimit {
-    pub min: Option<f64>,
-    pub max: Option<f64>,
-    pub max_step: Option<f64>,
-}
-
-/// `[tuning]` as the file has it.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RawTuning {
-    pub enabled: bool,
-    pub max_changes: usize,
-    pub apply_timeout: f64,
-    pub gamma1: RawLimit,
-    pub gamma2: RawLimit,
-    pub sigma1: RawLimit,
-    pub sigma2: RawLimit,
-    pub beta: RawLimit,
-    pub ref_amplitude: RawLimit,
-    pub ref_period: RawLimit,
-}
-
-impl Default for RawTuning {
-    fn default() -> Self {
-        RawTuning {
-            enabled: true,
-            max_changes: 1024,
-            apply_timeout: 1.0,
-            gamma1: RawLimit::default(),
-            gamma2: RawLimit::default(),
-            sigma1: RawLimit::default(),
-            sigma2: RawLimit::default(),
-            beta: RawLimit::default(),
-            ref_amplitude: RawLimit::default(),
-            ref_period: RawLimit::default(),
-        }
-    }
-}
+use crate::raw::{Tuning as RawTuning, TuningLimit as RawLimit};
+use afcmac::{AfcmacParams, Compensation, Signal};
 
 /// A key's range and largest step per change.
 #[derive(Debug, Clone, Copy, PartialEq)]

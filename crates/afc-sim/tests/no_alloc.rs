@@ -80,3 +80,33 @@ fn bad_input_and_saturation_paths_allocate_nothing() {
     assert_ne!(flags & afcmac::flags::SATURATED, 0);
     assert_ne!(flags & afcmac::flags::BAD_LENGTH, 0);
 }
+
+#[test]
+fn live_changes_between_steps_allocate_nothing() {
+    // What the controller's loop does when a change arrives: new gains (Theorem 2's check
+    // included) and a new reference signal, between two steps.
+    let cfg = load("ex1-pendulum-thm2");
+    let mut ctrl = cfg.build_controller();
+    let mut reference = cfg.build_reference();
+    reference.reserve_changes(64);
+    let live = cfg.tuning.reference.expect("a square wave can be changed live");
+    let signals: Vec<afcmac::Signal> =
+        [(2, 1.5, 4.0), (1, 0.8, 10.0), (0, 0.3, 0.0)].iter().map(|&(k, a, p)| live.signal(k, a, p).unwrap()).collect();
+    let mut x = [0.0, 0.0];
+    let before = allocations();
+    for k in 0..10_000u64 {
+        if k % 200 == 100 {
+            let g =
+                afcmac::Gains { gamma1: 30.0 + (k / 200) as f64, gamma2: 0.05, sigma1: 0.5, sigma2: 0.01, beta: 1.0 };
+            assert!(ctrl.set_gains(&g));
+            // Theorem 2 broken: refused on the real-time path too, without allocating.
+            assert!(!ctrl.set_gains(&afcmac::Gains { sigma1: 0.9, ..g }));
+            assert!(reference.change_signal(k, signals[(k / 200) as usize % 3].clone()));
+        }
+        reference.seek(k);
+        let out = ctrl.step(&x, &reference.derivatives());
+        x[0] += 1e-4 * out.u.clamp(-1.0, 1.0);
+    }
+    assert_eq!(allocations() - before, 0);
+    assert_eq!(reference.changes().len(), 50);
+}

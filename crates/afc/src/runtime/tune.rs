@@ -566,3 +566,134 @@ pub fn set(args: SetArgs) -> Result<bool> {
     }
     Ok(applied)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extra: &str) -> Config {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ex1-pendulum-thm2.toml");
+        let text = std::fs::read_to_string(&root).unwrap();
+        Config::parse(&format!("{text}\n{extra}"), &root).unwrap()
+    }
+
+    fn request(entries: &[&str], uid: u32) -> SetRequest {
+        let mut r = SetRequest { uid, count: entries.len() as u32, ..SetRequest::default() };
+        for (i, e) in entries.iter().enumerate() {
+            (r.keys[i], r.values[i]) = parse_entry(e).unwrap();
+        }
+        r
+    }
+
+    fn check(cfg: &Config, entries: &[&str]) -> Result<ParamChange, String> {
+        check_request(cfg, &cfg.build_controller(), &initial_params(cfg), &request(entries, 7), 7)
+    }
+
+    #[test]
+    fn each_key_has_its_range_its_step_and_theorem_2() {
+        let cfg = config("");
+        // ex1: gamma1 = 30 (range 3..300, step 30), sigma1 = 0.5 (Theorem 2's bound 0.5858).
+        let c = check(&cfg, &["gamma1=55", "beta=1.5"]).unwrap();
+        assert_eq!((c.gamma1, c.beta, c.keys), (55.0, 1.5, param_keys::GAMMA1 | param_keys::BETA));
+        assert_eq!(c.gamma2, cfg.controller.gamma2, "a key not set keeps its value");
+        let e = check(&cfg, &["gamma1=61"]).unwrap_err();
+        assert!(e.contains("largest step") && e.contains("tuning.gamma1.max_step"), "{e}");
+        let e = check(&cfg, &["sigma1=0.59"]).unwrap_err();
+        assert!(e.contains("Theorem 2") && e.contains("0.585786"), "{e}");
+        assert!(check(&cfg, &["sigma1=0.58"]).is_ok());
+        let e = check(&cfg, &["reference.amplitude=2.5"]).unwrap_err();
+        assert!(e.contains("outside its range [-2, 2]"), "{e}");
+        let e = check(&cfg, &["gamma1=40", "gamma1=41"]).unwrap_err();
+        assert!(e.contains("set twice"), "{e}");
+        // A change of kind keeps the period in effect (the square wave's 32 s).
+        let c = check(&cfg, &["reference.kind=sine"]).unwrap();
+        assert_eq!((c.ref_kind, c.ref_period), (ref_kind::SINE, 32.0));
+        // Another uid, tuning off, a switching controller's sigma.
+        let r = request(&["gamma1=40"], 8);
+        let e = check_request(&cfg, &cfg.build_controller(), &initial_params(&cfg), &r, 7).unwrap_err();
+        assert!(e.contains("uid 8 is not the deployment's user (uid 7)"), "{e}");
+        let off = config("[tuning]\nenabled = false\n");
+        assert!(check(&off, &["gamma1=40"]).unwrap_err().contains("tuning.enabled = false"));
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ex1-pendulum-thm1.toml");
+        let thm1 = Config::load(root).unwrap();
+        assert!(check(&thm1, &["sigma1=0.1"]).unwrap_err().contains("Theorem 1"));
+        assert!(check(&thm1, &["gamma1=35"]).is_ok());
+        // The configured limits replace the defaults.
+        let narrow = config("[tuning.gamma1]\nmax = 35.0\nmax_step = 2.0\n");
+        assert!(check(&narrow, &["gamma1=32"]).is_ok());
+        assert!(check(&narrow, &["gamma1=33"]).unwrap_err().contains("largest step"));
+        assert!(check(&config("[tuning.gamma1]\nmax = 31.0\n"), &["gamma1=32"]).unwrap_err().contains("range"));
+    }
+
+    #[test]
+    fn bad_tuning_settings_are_named() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ex1-pendulum-thm2.toml");
+        let text = std::fs::read_to_string(&root).unwrap();
+        for (extra, key) in [
+            ("[tuning.gamma1]\nmin = 0.0\n", "tuning.gamma1.min"),
+            ("[tuning.sigma2]\nmax_step = 0.0\n", "tuning.sigma2.max_step"),
+            ("[tuning.beta]\nmin = 2.0\nmax = 1.0\n", "tuning.beta"),
+            ("[tuning]\napply_timeout = 0.0\n", "tuning.apply_timeout"),
+            ("[tuning]\nmax_changes = 0\n", "tuning.max_changes"),
+        ] {
+            let e = Config::parse(&format!("{text}\n{extra}"), &root).unwrap_err();
+            assert_eq!(e.key, key, "{extra}: {e}");
+        }
+        assert!(Config::parse(&format!("{text}\n[tuning]\ngamma9 = {{ min = 1.0 }}\n"), &root).is_err());
+    }
+
+    #[test]
+    fn parse_entry_takes_names_kinds_and_numbers() {
+        assert_eq!(parse_entry("gamma1=40").unwrap(), (param_keys::GAMMA1, 40.0));
+        assert_eq!(parse_entry(" reference.kind = square ").unwrap(), (param_keys::REF_KIND, 1.0));
+        assert!(parse_entry("reference.kind=triangle").unwrap_err().to_string().contains("constant"));
+        assert!(parse_entry("gamma1=nan").is_err());
+        assert!(parse_entry("gamma1").is_err());
+        assert!(parse_entry("controller.g=1").unwrap_err().to_string().contains("cannot be set live"));
+    }
+
+    #[test]
+    fn the_mailbox_hands_over_a_change_once_or_withdraws_it() {
+        let m = Mailbox::new();
+        let stop = AtomicBool::new(false);
+        assert!(m.take(5).is_none());
+        let c = ParamChange { keys: param_keys::GAMMA1, index: 3, gamma1: 40.0, ..ParamChange::default() };
+        // Nobody takes it: withdrawn after the timeout, and the loop then finds nothing.
+        m.offer(&c);
+        assert_eq!(m.wait(Duration::from_millis(5), &stop), None);
+        assert!(m.take(6).is_none());
+        // Taken by the loop at cycle 9 and finished there.
+        m.offer(&c);
+        let got = m.take(9).unwrap();
+        assert_eq!((got.seq, got.index, got.gamma1, got.keys), (9, 3, 40.0, param_keys::GAMMA1));
+        assert!(m.take(9).is_none(), "handed over twice");
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                std::thread::sleep(Duration::from_millis(20));
+                m.finish(9, 123, true);
+            });
+            // A claimed change is not withdrawn at the timeout: the wait sees it applied.
+            assert_eq!(m.wait(Duration::from_millis(1), &stop), Some((9, 123, true)));
+        });
+        assert!(m.take(10).is_none());
+    }
+
+    #[test]
+    fn the_change_list_reads_back_as_written_and_refuses_disorder() {
+        let dir = std::env::temp_dir().join(format!("afc-tune-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert!(load_changes(&dir).unwrap().is_empty());
+        let a = ParamChange { seq: 10, index: 0, keys: 1, gamma1: 0.1 + 0.2, ..ParamChange::default() };
+        let b = ParamChange { seq: 20, index: 1, keys: 64, ref_amplitude: -0.0, ..a };
+        write_changes(&dir, &[a, b]).unwrap();
+        let back = load_changes(&dir).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[0].gamma1.to_bits(), a.gamma1.to_bits());
+        assert_eq!((back[1].seq, back[1].index, back[1].keys), (20, 1, 64));
+        write_changes(&dir, &[b, a]).unwrap();
+        assert!(load_changes(&dir).unwrap_err().to_string().contains("out of order"));
+        std::fs::write(dir.join(CHANGES_FILE), "[{\"seq\": 1}]").unwrap();
+        assert!(load_changes(&dir).unwrap_err().to_string().contains("incomplete"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
