@@ -80,7 +80,8 @@ pub struct StateSample {
     /// CLOCK_MONOTONIC when the state was read, in ns.
     pub t_mono_ns: u64,
     pub order: u32,
-    pub _reserved: u32,
+    /// The HAL process that published it.
+    pub hal_pid: u32,
     /// Samples this HAL process has published before this one: consecutive even where the HAL
     /// skips overdue cycles, so a subscriber can count what it missed.
     pub index: u64,
@@ -96,7 +97,7 @@ impl Default for StateSample {
             seq: 0,
             t_mono_ns: 0,
             order: 0,
-            _reserved: 0,
+            hal_pid: 0,
             index: 0,
             x: [0.0; MAX_STATE],
         }
@@ -194,7 +195,8 @@ pub struct ControllerStart {
     pub config_hash: u64,
     /// The cycle of the snapshot it restored (with [`start_flags::RESTORED`]).
     pub restored_seq: u64,
-    /// Parameter changes it received from the run's change list and applied before its loop.
+    /// Parameter changes it received from the run's change list and applied before its first
+    /// step (0 where the list was an earlier HAL run's: see `runtime::tune`).
     pub changes_loaded: u64,
     /// CLOCK_MONOTONIC at the record's publication, ns.
     pub t_mono_ns: u64,
@@ -277,6 +279,9 @@ pub struct ParamChange {
     pub ref_period: f64,
     /// CLOCK_MONOTONIC when it was applied, ns.
     pub t_mono_ns: u64,
+    /// The HAL process whose cycle `seq` is (its states' [`StateSample::hal_pid`]).
+    pub hal_pid: u32,
+    pub _reserved: u32,
 }
 
 impl Default for ParamChange {
@@ -297,6 +302,8 @@ impl Default for ParamChange {
             ref_amplitude: 0.0,
             ref_period: 0.0,
             t_mono_ns: 0,
+            hal_pid: 0,
+            _reserved: 0,
         }
     }
 }
@@ -460,7 +467,7 @@ impl<T: Described + Copy + core::fmt::Debug + ZeroCopySend> Payload for T {}
 
 impl Described for StateSample {
     const SCHEMA: &'static str = "afc.State";
-    const UNLOGGED_BYTES: usize = 4 + 4; // version, _reserved
+    const UNLOGGED_BYTES: usize = 4; // version
     const FIELDS: &'static [Field<Self>] = &[
         Field {
             name: "seq",
@@ -488,6 +495,7 @@ impl Described for StateSample {
             doc: "the measured state [y, y', ...] in SI units",
             get: |s| Value::Fs(&s.x[..(s.order as usize).min(MAX_STATE)]),
         },
+        Field { name: "hal_pid", kind: Kind::U32, doc: "the HAL process", get: |s| Value::U(s.hal_pid as u64) },
     ];
 }
 
@@ -621,7 +629,7 @@ impl Described for ControllerStart {
 
 impl Described for ParamChange {
     const SCHEMA: &'static str = "afc.ParamChange";
-    const UNLOGGED_BYTES: usize = 4; // version
+    const UNLOGGED_BYTES: usize = 4 + 4; // version, _reserved
     const FIELDS: &'static [Field<Self>] = &[
         Field { name: "seq", kind: Kind::U64, doc: "the cycle it took effect in", get: |c| Value::U(c.seq) },
         Field { name: "index", kind: Kind::U64, doc: "changes of the run before it", get: |c| Value::U(c.index) },
@@ -657,6 +665,7 @@ impl Described for ParamChange {
             get: |c| Value::F(c.ref_period),
         },
         Field { name: "t_mono_ns", kind: Kind::U64, doc: "CLOCK_MONOTONIC, ns", get: |c| Value::U(c.t_mono_ns) },
+        Field { name: "hal_pid", kind: Kind::U32, doc: "the HAL process", get: |c| Value::U(c.hal_pid as u64) },
     ];
 }
 
@@ -1074,16 +1083,16 @@ mod tests {
         st.x[..3].copy_from_slice(&[0.5, -1.25, f64::NAN]);
         check_described(&st, 3);
         check_described(&StateSample { order: 2, ..st }, 2);
-        let cmd = CommandSample { seq: 9, u: 1.5, w_norm: 2.0, compute_ns: 120, ..Default::default() };
+        let cmd = CommandSample { seq: 9, u: 1.5, w_norm: 2.0, compute_ns: 120, order: 2, ..Default::default() };
         check_described(&cmd, 2);
         check_described(&HalStatus { seq: 4, applied_u: -0.5, faults: 2, ..Default::default() }, 2);
         check_described(&ControllerStart { session: 7, d_hat: 2.5, w: [0.25; WEIGHTS], ..Default::default() }, 2);
         check_described(&ParamChange { seq: 3, gamma1: 40.0, ..Default::default() }, 2);
         // The CSV state columns follow the state's order, and the values land under their names.
-        assert_eq!(fields::csv_header::<StateSample>(3), "seq,index,t_mono_ns,hal_flags,order,x0,x1,x2");
+        assert_eq!(fields::csv_header::<StateSample>(3), "seq,index,t_mono_ns,hal_flags,order,x0,x1,x2,hal_pid");
         let mut row = String::new();
         fields::write_csv(&st, 3, &mut row);
-        assert_eq!(row, "7,3,11,5,3,0.5,-1.25,NaN");
+        assert_eq!(row, "7,3,11,5,3,0.5,-1.25,NaN,0");
         // JSON has no NaN: a non-finite value is null, in the array and in its flat key.
         let json = fields::to_json(&st);
         assert!(json.contains("\"x\":[0.5,-1.25,null]") && json.contains("\"x2\":null"), "{json}");

@@ -193,6 +193,7 @@ fn change_of(m: &afc_mcap::Message) -> Result<ParamChange, String> {
         ref_amplitude: f["ref_amplitude"],
         ref_period: f["ref_period"],
         t_mono_ns: i["t_mono_ns"],
+        hal_pid: i["hal_pid"] as u32,
         ..ParamChange::default()
     })
 }

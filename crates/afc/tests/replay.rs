@@ -355,3 +355,63 @@ fn live_changes_in_real_time_replay_and_a_restarted_controller_rejoins_the_chang
     // controller's publisher: iceoryx2 0.10's known limit, in ARCHITECTURE.md).
     assert!(run.controllers.iter().all(|c| c.rt_allocations == 0), "{:?}", run.controllers);
 }
+
+/// Starts `afc ROLE CFG --out OUT --lockstep ARGS` and waits for its READY line; the child and
+/// its stderr reader.
+fn start_role(role: &str, cfg: &Path, out: &Path, args: &[&str]) -> (Child, std::thread::JoinHandle<String>) {
+    use std::io::{BufRead, BufReader, Read};
+    let mut child = afc()
+        .arg(role)
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .arg("--lockstep")
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let stderr = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = err.read_to_string(&mut s);
+        s
+    });
+    if role != "hal" {
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        assert!(line.starts_with(&format!("READY {role}")), "{role}: {line}");
+    }
+    (child, stderr)
+}
+
+#[test]
+fn a_deployment_started_again_discards_the_earlier_runs_changes() {
+    let _g = serial();
+    // The roles one by one, as systemd starts them (controller before HAL), in a run directory
+    // that holds an earlier run's change list: a sine reference from cycle 100, made under a
+    // HAL process long gone.
+    let (cfg, out, deployment) = test_config("again", "");
+    std::fs::create_dir_all(&out).unwrap();
+    let stale = r#"[{"seq":100,"index":0,"keys":96,"session":1,"requester_uid":0,"ref_kind":2,"gamma1":30,"gamma2":0.05,"sigma1":0.5,"sigma2":0.01,"beta":1,"ref_amplitude":1.5,"ref_period":32,"t_mono_ns":1,"hal_pid":1}]"#;
+    std::fs::write(out.join("param-changes.json"), stale).unwrap();
+    let (mut logger, logger_err) = start_role("logger", &cfg, &out, &[]);
+    let (mut controller, controller_err) = start_role("controller", &cfg, &out, &[]);
+    let (hal, _) = start_role("hal", &cfg, &out, &["--cycles", "2000"]);
+    assert!(hal.wait_with_output().unwrap().status.success());
+    for p in [&mut controller, &mut logger] {
+        common::kill(p.id() as i32, libc::SIGTERM);
+        assert!(p.wait().unwrap().success());
+    }
+    let said = controller_err.join().unwrap();
+    let _ = logger_err.join();
+    assert!(said.contains("is an earlier run's") && said.contains("discarded"), "{said}");
+    let _ = afc_ipc::remove_deployment_domain(&deployment);
+    // Every command is the configuration's own: the square wave, no change.
+    let v = replay_equal(&out, 2000);
+    assert_eq!(u(&v["sessions"][0]["changes_loaded"]), 0);
+    let cmds = messages(&out.join("afc.mcap"), "/command");
+    let mut plain = afc_config::Config::load(&cfg).unwrap().build_reference();
+    plain.seek(1999);
+    assert_eq!(cmds[1999]["yd"].as_f64().map(f64::to_bits), Some(plain.derivatives()[0].to_bits()));
+}

@@ -311,7 +311,7 @@ impl Stepper {
             sleep_until_ns(now_ns() + periods * self.period_ns);
         }
         let t0 = now_ns();
-        if let Some(change) = mailbox.take(k) {
+        if let Some(change) = mailbox.take(k, s.hal_pid) {
             let applied = self.law.apply(&change).is_ok();
             mailbox.finish(k, t0, applied);
         }
@@ -336,6 +336,29 @@ impl Stepper {
         self.steps += 1;
         cmd
     }
+}
+
+/// Applies the run's loaded change list at the first state, from HAL process `hal_pid`, if its
+/// last change was made under that HAL (whether it was kept).
+fn start_changes(law: &mut Law, loaded: &[afc_ipc::ParamChange], hal_pid: u32) -> Result<bool> {
+    let Some(last) = loaded.last() else { return Ok(true) };
+    if last.hal_pid != hal_pid {
+        eprintln!(
+            "afc controller: {} is an earlier run's (made under HAL process {}, this one is {}): its {} change(s) discarded",
+            tune::CHANGES_FILE,
+            last.hal_pid,
+            hal_pid,
+            loaded.len()
+        );
+        return Ok(false);
+    }
+    for c in loaded {
+        if law.apply(c).is_err() {
+            anyhow::bail!("{}: change {} does not apply to this configuration", tune::CHANGES_FILE, c.index);
+        }
+    }
+    eprintln!("afc controller: {} parameter change(s) of the run applied (from {})", loaded.len(), tune::CHANGES_FILE);
+    Ok(true)
 }
 
 /// Publishes the start record for the logger (before the loop: it allocates).
@@ -377,27 +400,15 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     let mut law = Law::new(&cfg);
     // The adaptive state restarts from the configured initial values, or from a snapshot.
     let snapshots = Snapshots::start(&cfg, &args.out, &mut law.ctrl);
-    // The run's parameter changes so far: a restarted controller rejoins them.
-    let changes = tune::load_changes(&args.out)?;
-    for c in &changes {
-        if law.apply(c).is_err() {
-            anyhow::bail!("{}: change {} does not apply to this configuration", tune::CHANGES_FILE, c.index);
-        }
-    }
-    if !changes.is_empty() {
-        eprintln!(
-            "afc controller: {} parameter change(s) of the run applied (from {})",
-            changes.len(),
-            tune::CHANGES_FILE
-        );
-    }
+    // The run's parameter changes so far: a restarted controller rejoins them (applied at the
+    // first state, once it is known that they were made under the HAL that sends it).
+    let loaded = tune::load_changes(&args.out)?;
     let ports = Ports::open(&cfg)?;
-    publish_start(&ports, &cfg_text, &law, snapshots.restored, changes.len());
     let tuner = tune::Tuner::start(tune::TunerStart {
         cfg: cfg.clone(),
         ctrl: law.ctrl.clone(),
         out: args.out.clone(),
-        changes,
+        changes: loaded.clone(),
     })?;
     realtime_setup(
         "controller",
@@ -438,6 +449,9 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
         // Start-up ends with the first sample: connecting to the HAL's publisher (which
         // iceoryx2 does on the first receive) allocates; nothing after that may.
         if stepper.first_seq.is_none() {
+            let kept = start_changes(&mut stepper.law, &loaded, s.hal_pid)?;
+            tuner.mailbox.decide(if kept { tune::LIST_KEPT } else { tune::LIST_DISCARDED });
+            publish_start(&ports, &cfg_text, &stepper.law, snapshots.restored, if kept { loaded.len() } else { 0 });
             // Connect to the subscribers now (it allocates), not inside the first send.
             let _ = ports.command.update_connections();
             let _ = ports.notifier.update_connections();

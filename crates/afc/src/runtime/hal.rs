@@ -392,6 +392,9 @@ struct Loop<H: LoopBackend> {
     /// How long the HAL spins for the command before it blocks (`ipc.hal_spin`).
     spin_ns: u64,
     base_flags: u32,
+    /// This process's pid, in every state sample (a restarted controller tells by it whether the
+    /// run's parameter changes were made under this HAL's count of cycles).
+    pid: u32,
     m: Measurement,
     /// States published by this process (consecutive, skips or not).
     index: u64,
@@ -503,6 +506,7 @@ impl<H: LoopBackend> Loop<H> {
             t_mono_ns: now_ns(),
             order: self.m.order as u32,
             hal_flags: flags | self.policy.flags(),
+            hal_pid: self.pid,
             ..StateSample::default()
         };
         state.x[..self.m.order].copy_from_slice(self.m.state());
@@ -756,6 +760,7 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
         clock: LoopClock::starting_in(plan.period_ns, 2_000_000),
         spin_ns: (cfg.runtime.hal_spin * 1e9) as u64,
         base_flags: H::FLAGS | if plan.lockstep { hal_flags::LOCKSTEP } else { 0 },
+        pid: std::process::id(),
         m: Measurement::default(),
         index: 0,
         tick: 0,

@@ -10,6 +10,12 @@
 //! publishes the change for the log, writes the run's change list (`param-changes.json` in the
 //! run directory, from which a restarted controller rejoins the same parameters and reference
 //! trajectory) and answers with the cycle it took effect in.
+//!
+//! The list belongs to one count of cycles, one HAL process's: each change records the HAL's pid
+//! (its states carry it), and a controller keeps the list it loads only if its last change was
+//! made under the HAL whose first state it receives (a whole deployment started again, whose
+//! controller starts before its HAL, finds the earlier run's list and discards it). It applies
+//! the kept list at that first state, before its first step, and says so in its start record.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -38,7 +44,17 @@ pub struct Mailbox {
     /// The cycle it took effect in.
     applied_seq: AtomicU64,
     applied_t: AtomicU64,
+    applied_hal: AtomicU32,
+    /// The run's change list as loaded at start: 0 until the first state, then [`LIST_KEPT`] or
+    /// [`LIST_DISCARDED`] (it was an earlier HAL process's).
+    list: AtomicU32,
 }
+
+/// [`Mailbox::decide`]: the loaded change list is this HAL run's and applies.
+pub const LIST_KEPT: u32 = 1;
+/// [`Mailbox::decide`]: the loaded change list was made under another HAL process (another
+/// count of cycles) and was discarded.
+pub const LIST_DISCARDED: u32 = 2;
 
 impl Mailbox {
     pub fn new() -> Mailbox {
@@ -47,7 +63,14 @@ impl Mailbox {
             words: core::array::from_fn(|_| AtomicU64::new(0)),
             applied_seq: AtomicU64::new(0),
             applied_t: AtomicU64::new(0),
+            applied_hal: AtomicU32::new(0),
+            list: AtomicU32::new(0),
         }
+    }
+
+    /// From the loop, at its first state: what became of the loaded change list.
+    pub fn decide(&self, list: u32) {
+        self.list.store(list, Ordering::Release);
     }
 
     fn offer(&self, c: &ParamChange) {
@@ -73,13 +96,14 @@ impl Mailbox {
     /// From the loop, before it answers cycle `seq`: the change waiting, if any, claimed so that
     /// the tuning thread can no longer withdraw it (atomics only). Apply it, then
     /// [`Mailbox::finish`].
-    pub fn take(&self, seq: u64) -> Option<ParamChange> {
+    pub fn take(&self, seq: u64, hal_pid: u32) -> Option<ParamChange> {
         if self.state.load(Ordering::Acquire) != PENDING
             || self.state.compare_exchange(PENDING, CLAIMED, Ordering::AcqRel, Ordering::Acquire).is_err()
         {
             return None;
         }
         let w: [u64; 11] = core::array::from_fn(|i| self.words[i].load(Ordering::Relaxed));
+        self.applied_hal.store(hal_pid, Ordering::Relaxed);
         let f = f64::from_bits;
         Some(ParamChange {
             keys: w[0] as u32,
@@ -95,6 +119,7 @@ impl Mailbox {
             beta: f(w[8]),
             ref_amplitude: f(w[9]),
             ref_period: f(w[10]),
+            hal_pid,
             ..ParamChange::default()
         })
     }
@@ -165,6 +190,7 @@ pub fn change_from_json(v: &serde_json::Value) -> Option<ParamChange> {
         ref_amplitude: f("ref_amplitude")?,
         ref_period: f("ref_period")?,
         t_mono_ns: u("t_mono_ns")?,
+        hal_pid: u("hal_pid")? as u32,
         ..ParamChange::default()
     })
 }
@@ -395,6 +421,7 @@ fn serve(s: TunerStart, mailbox: &Mailbox, stop: &AtomicBool, ready: std::sync::
     let my_uid = afc_ipc::effective_uid();
     let mut changes = s.changes;
     let mut current = changes.last().copied().unwrap_or_else(|| initial_params(&s.cfg));
+    let mut decided = false;
     let timeout = Duration::from_secs_f64(s.cfg.tuning.apply_timeout);
     while !stop.load(Ordering::Relaxed) {
         let active = match server.receive() {
@@ -405,6 +432,22 @@ fn serve(s: TunerStart, mailbox: &Mailbox, stop: &AtomicBool, ready: std::sync::
             }
         };
         let req = *active.payload();
+        if !decided {
+            match mailbox.list.load(Ordering::Acquire) {
+                0 => {
+                    let why =
+                        "the controller has not received its first state yet (is the HAL running?): nothing changed";
+                    let _ = active.send_copy(SetResponse::refused(set_status::NOT_APPLIED, why));
+                    continue;
+                }
+                LIST_DISCARDED => {
+                    changes.clear();
+                    current = initial_params(&s.cfg);
+                }
+                _ => {}
+            }
+            decided = true;
+        }
         let answer = match check_request(&s.cfg, &s.ctrl, &current, &req, my_uid) {
             Err(why) => SetResponse::refused(set_status::REFUSED, &why),
             Ok(_) if changes.len() >= s.cfg.tuning.max_changes => SetResponse::refused(
@@ -429,6 +472,7 @@ fn serve(s: TunerStart, mailbox: &Mailbox, stop: &AtomicBool, ready: std::sync::
                     Some((cycle, t, true)) => {
                         next.seq = cycle;
                         next.t_mono_ns = t;
+                        next.hal_pid = mailbox.applied_hal.load(Ordering::Relaxed);
                         next.session = u64::from(std::process::id());
                         // The log first, then the run's list (a restarted controller's), then the answer.
                         let _ = log.send_copy(next);
@@ -656,17 +700,17 @@ mod tests {
     fn the_mailbox_hands_over_a_change_once_or_withdraws_it() {
         let m = Mailbox::new();
         let stop = AtomicBool::new(false);
-        assert!(m.take(5).is_none());
+        assert!(m.take(5, 1).is_none());
         let c = ParamChange { keys: param_keys::GAMMA1, index: 3, gamma1: 40.0, ..ParamChange::default() };
         // Nobody takes it: withdrawn after the timeout, and the loop then finds nothing.
         m.offer(&c);
         assert_eq!(m.wait(Duration::from_millis(5), &stop), None);
-        assert!(m.take(6).is_none());
+        assert!(m.take(6, 1).is_none());
         // Taken by the loop at cycle 9 and finished there.
         m.offer(&c);
-        let got = m.take(9).unwrap();
+        let got = m.take(9, 1).unwrap();
         assert_eq!((got.seq, got.index, got.gamma1, got.keys), (9, 3, 40.0, param_keys::GAMMA1));
-        assert!(m.take(9).is_none(), "handed over twice");
+        assert!(m.take(9, 1).is_none(), "handed over twice");
         std::thread::scope(|s| {
             s.spawn(|| {
                 std::thread::sleep(Duration::from_millis(20));
@@ -675,7 +719,7 @@ mod tests {
             // A claimed change is not withdrawn at the timeout: the wait sees it applied.
             assert_eq!(m.wait(Duration::from_millis(1), &stop), Some((9, 123, true)));
         });
-        assert!(m.take(10).is_none());
+        assert!(m.take(10, 1).is_none());
     }
 
     #[test]
@@ -684,12 +728,12 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         assert!(load_changes(&dir).unwrap().is_empty());
         let a = ParamChange { seq: 10, index: 0, keys: 1, gamma1: 0.1 + 0.2, ..ParamChange::default() };
-        let b = ParamChange { seq: 20, index: 1, keys: 64, ref_amplitude: -0.0, ..a };
+        let b = ParamChange { seq: 20, index: 1, keys: 64, ref_amplitude: -0.0, hal_pid: 77, ..a };
         write_changes(&dir, &[a, b]).unwrap();
         let back = load_changes(&dir).unwrap();
         assert_eq!(back.len(), 2);
         assert_eq!(back[0].gamma1.to_bits(), a.gamma1.to_bits());
-        assert_eq!((back[1].seq, back[1].index, back[1].keys), (20, 1, 64));
+        assert_eq!((back[1].seq, back[1].index, back[1].keys, back[1].hal_pid), (20, 1, 64, 77));
         write_changes(&dir, &[b, a]).unwrap();
         assert!(load_changes(&dir).unwrap_err().to_string().contains("out of order"));
         std::fs::write(dir.join(CHANGES_FILE), "[{\"seq\": 1}]").unwrap();
