@@ -83,9 +83,12 @@ pub struct ReplaySummary {
     pub compared: u64,
     pub divergent: u64,
     pub first_divergence: Option<Divergence>,
+    /// s in all: reading and decoding the files, checking them, recomputing and comparing.
     pub wall_s: f64,
-    /// Commands recomputed and compared per second of wall time (decoding excluded).
+    /// Commands compared per second of `wall_s` (`None` with nothing compared).
     pub cycles_per_s: Option<f64>,
+    /// Commands recomputed and compared per second of that part alone (reading excluded).
+    pub recompute_cycles_per_s: Option<f64>,
 }
 
 /// A decoded message's fields, by name.
@@ -382,8 +385,9 @@ pub fn replay(path: &Path, overrides: &[String], any_build: bool, partial: bool)
             );
         }
     }
-    let decoded = t0.elapsed();
     let t1 = std::time::Instant::now();
+    let total: u64 = sessions.iter().map(|(_, c)| c.len() as u64).sum();
+    let mut progress = crate::progress::Progress::new("afc replay");
     let (mut compared, mut divergent, mut first) = (0u64, 0u64, None);
     let mut summaries = Vec::new();
     for (st, cmds) in &sessions {
@@ -401,6 +405,9 @@ pub fn replay(path: &Path, overrides: &[String], any_build: bool, partial: bool)
             }
             let r = law.step(c.seq, &c.x);
             compared += 1;
+            if compared.is_multiple_of(65536) {
+                progress.update(compared, total);
+            }
             let (a, b) = (compared_bits(c), compared_bits(&r));
             if a != b {
                 divergent += 1;
@@ -433,8 +440,10 @@ pub fn replay(path: &Path, overrides: &[String], any_build: bool, partial: bool)
             last_cycle: cmds.last().map(|c| c.seq),
         });
     }
+    progress.finish();
     let stepping = t1.elapsed().as_secs_f64();
-    let _ = decoded;
+    let wall_s = t0.elapsed().as_secs_f64();
+    let rate = |s: f64| (compared > 0 && s > 0.0).then(|| compared as f64 / s);
     Ok(ReplaySummary {
         files: log.files,
         build_id: build,
@@ -445,8 +454,9 @@ pub fn replay(path: &Path, overrides: &[String], any_build: bool, partial: bool)
         compared,
         divergent,
         first_divergence: first,
-        wall_s: t0.elapsed().as_secs_f64(),
-        cycles_per_s: (compared > 0 && stepping > 0.0).then(|| compared as f64 / stepping),
+        wall_s,
+        cycles_per_s: rate(wall_s),
+        recompute_cycles_per_s: rate(stepping),
     })
 }
 
@@ -504,8 +514,10 @@ fn print_human(s: &ReplaySummary) {
             println!("    {:<10} logged {:e}, replayed {:e}", f.field, f.logged, f.replayed);
         }
     }
-    match s.cycles_per_s {
-        Some(r) => println!("  {:.0} cycles/s ({:.3} s in all)", r, s.wall_s),
-        None => println!("  no commands to compare ({:.3} s)", s.wall_s),
+    match (s.cycles_per_s, s.recompute_cycles_per_s) {
+        (Some(r), Some(q)) => {
+            println!("  {:.0} cycles/s in all ({:.3} s), {:.0} cycles/s recomputing alone", r, s.wall_s, q)
+        }
+        _ => println!("  no commands to compare ({:.3} s)", s.wall_s),
     }
 }
