@@ -81,8 +81,8 @@ pub fn stats(bytes: &[u8]) -> Stats {
         t.sequence_last = Some(m.sequence);
         first = first.min(m.log_time);
         last = last.max(m.log_time);
-        match m.value().ok().and_then(|v| v["index"].as_u64()) {
-            Some(i) => {
+        match m.value().map(|v| v["index"].as_u64()) {
+            Ok(Some(i)) => {
                 if let Some(prev) = a.last_index
                     && i > prev + 1
                 {
@@ -92,7 +92,9 @@ pub fn stats(bytes: &[u8]) -> Stats {
                 t.index_last = Some(i);
                 a.last_index = Some(i);
             }
-            None => t.undecodable += 1,
+            // A record without a publication index (a controller's start record).
+            Ok(None) => {}
+            Err(_) => t.undecodable += 1,
         }
     });
     let topics: BTreeMap<String, TopicStats> = topics
@@ -150,13 +152,13 @@ impl std::fmt::Display for Stats {
         )?;
         writeln!(
             f,
-            "{:<12} {:<14} {:>9} {:>9} {:>15} {:>10} {:>15} {:>8}",
+            "{:<17} {:<20} {:>9} {:>9} {:>15} {:>10} {:>15} {:>8}",
             "topic", "schema", "encoding", "messages", "payload B/msg", "seq gaps", "seq missing", "lost"
         )?;
         for (name, t) in &self.topics {
             writeln!(
                 f,
-                "{name:<12} {:<14} {:>9} {:>9} {:>15.1} {:>10} {:>15} {:>8}",
+                "{name:<17} {:<20} {:>9} {:>9} {:>15.1} {:>10} {:>15} {:>8}",
                 t.schema,
                 t.encoding,
                 t.messages,

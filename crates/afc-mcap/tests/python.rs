@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use afc_ipc::fields::{Described, Value};
-use afc_ipc::{CommandSample, HalStatus, MAX_STATE, StateSample};
+use afc_ipc::{CommandSample, ControllerStart, HalStatus, MAX_STATE, ParamChange, StateSample};
 use afc_mcap::{Encoding, Writer};
 
 fn root() -> PathBuf {
@@ -66,8 +66,15 @@ fn samples() -> (Vec<StateSample>, Vec<CommandSample>, Vec<HalStatus>) {
     let mut hs = Vec::new();
     for (k, (&x, &u)) in doubles.iter().zip(&ints).enumerate() {
         let order = (k % (MAX_STATE + 1)) as u32;
-        let mut s =
-            StateSample { seq: k as u64, index: u, t_mono_ns: u, hal_flags: u as u32, order, ..Default::default() };
+        let mut s = StateSample {
+            seq: k as u64,
+            index: u,
+            t_mono_ns: u,
+            hal_flags: u as u32,
+            order,
+            hal_pid: u as u32,
+            ..Default::default()
+        };
         for i in 0..order as usize {
             s.x[i] = doubles[(k + i) % doubles.len()];
         }
@@ -89,6 +96,9 @@ fn samples() -> (Vec<StateSample>, Vec<CommandSample>, Vec<HalStatus>) {
             compute_ns: u,
             t_rx_mono_ns: u,
             t_mono_ns: u,
+            session: u as u32,
+            order,
+            x: s.x,
             ..Default::default()
         });
         hs.push(HalStatus {
@@ -108,6 +118,52 @@ fn samples() -> (Vec<StateSample>, Vec<CommandSample>, Vec<HalStatus>) {
     (st, cm, hs)
 }
 
+/// A start record and a parameter change per edge value.
+fn records() -> (Vec<ControllerStart>, Vec<ParamChange>) {
+    let doubles = [0.0, -0.0, 1.0 / 3.0, -2.5e-310, f64::MAX, f64::MIN, f64::INFINITY, f64::NEG_INFINITY, f64::NAN];
+    let ints = [0, 1, 127, 128, 16_383, 16_384, u32::MAX as u64, 1 << 53, u64::MAX];
+    let starts = doubles
+        .iter()
+        .zip(&ints)
+        .enumerate()
+        .map(|(k, (&x, &u))| ControllerStart {
+            flags: u as u32,
+            session: u,
+            build_id: u,
+            config_hash: u,
+            restored_seq: u,
+            changes_loaded: u,
+            t_mono_ns: u,
+            d_hat: x,
+            w: core::array::from_fn(|i| doubles[(k + i) % doubles.len()]),
+            ..Default::default()
+        })
+        .collect();
+    let changes = doubles
+        .iter()
+        .zip(&ints)
+        .map(|(&x, &u)| ParamChange {
+            keys: u as u32,
+            seq: u,
+            index: u,
+            session: u,
+            requester_uid: u as u32,
+            ref_kind: u as u32,
+            gamma1: x,
+            gamma2: -x,
+            sigma1: x,
+            sigma2: x,
+            beta: x,
+            ref_amplitude: x,
+            ref_period: x,
+            t_mono_ns: u,
+            hal_pid: u as u32,
+            ..Default::default()
+        })
+        .collect();
+    (starts, changes)
+}
+
 /// JSON values equal as numbers (`-0` is read back as the integer 0, as JSON means it).
 fn json_eq(a: &serde_json::Value, b: &serde_json::Value) -> bool {
     use serde_json::Value::{Array, Number, Object};
@@ -125,33 +181,42 @@ fn round_trip(encoding: Encoding) {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("edges.mcap");
     let (st, cm, hs) = samples();
+    let (starts, changes) = records();
     let mut w = Writer::create(&path, "afc-mcap python test", encoding, 4).unwrap();
     let ch = [
         w.add_channel::<StateSample>("/state").unwrap(),
         w.add_channel::<CommandSample>("/command").unwrap(),
         w.add_channel::<HalStatus>("/hal_status").unwrap(),
+        w.add_channel::<ControllerStart>("/controller_start").unwrap(),
+        w.add_channel::<ParamChange>("/param_change").unwrap(),
     ];
     for k in 0..st.len() {
         let t = 1_000 + k as u64;
         w.write(ch[0], k as u32, t, t, &st[k]).unwrap();
         w.write(ch[1], k as u32, t, t, &cm[k]).unwrap();
         w.write(ch[2], k as u32, t, t, &hs[k]).unwrap();
+        w.write(ch[3], k as u32, t, t, &starts[k]).unwrap();
+        w.write(ch[4], k as u32, t, t, &changes[k]).unwrap();
     }
     w.finish().unwrap();
     let dump = python_dump(&path);
-    assert_eq!(dump.len(), 3 * st.len());
+    assert_eq!(dump.len(), 5 * st.len());
     for (i, m) in dump.iter().enumerate() {
-        let k = i / 3;
+        let k = i / 5;
         assert_eq!(m["sequence"].as_u64(), Some(k as u64));
         match (m["topic"].as_str().unwrap(), encoding) {
             ("/state", Encoding::Protobuf) => check(&m["data"], &st[k]),
             ("/command", Encoding::Protobuf) => check(&m["data"], &cm[k]),
             ("/hal_status", Encoding::Protobuf) => check(&m["data"], &hs[k]),
+            ("/controller_start", Encoding::Protobuf) => check(&m["data"], &starts[k]),
+            ("/param_change", Encoding::Protobuf) => check(&m["data"], &changes[k]),
             // JSON has no NaN or infinity (they are null): compare with our own JSON instead.
             (topic, Encoding::Json) => {
                 let ours = match topic {
                     "/state" => afc_ipc::fields::to_json(&st[k]),
                     "/command" => afc_ipc::fields::to_json(&cm[k]),
+                    "/controller_start" => afc_ipc::fields::to_json(&starts[k]),
+                    "/param_change" => afc_ipc::fields::to_json(&changes[k]),
                     _ => afc_ipc::fields::to_json(&hs[k]),
                 };
                 let ours: serde_json::Value = serde_json::from_str(&ours).unwrap();

@@ -13,7 +13,7 @@ use afc_report::RunSummary;
 use serde_json::Value;
 
 mod common;
-use common::{afc, pid_of, u};
+use common::{afc, finish_run as finish, u, wait_for_pid};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
@@ -27,24 +27,6 @@ fn test_config(name: &str, extra: &str) -> (PathBuf, PathBuf, String) {
 
 fn spawn_run(cfg: &Path, out: &Path, args: &[&str]) -> Child {
     common::spawn_run(cfg, out, args, &[])
-}
-
-fn finish(child: Child) -> RunSummary {
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "afc run failed: {stderr}");
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
-}
-
-fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
-    let t = Instant::now();
-    loop {
-        if let Some(p) = pid_of(role, cfg) {
-            return p;
-        }
-        assert!(t.elapsed() < Duration::from_secs(30), "no {role} process appeared");
-        std::thread::sleep(Duration::from_millis(10));
-    }
 }
 
 /// Waits until the controller of `cfg` has answered a few hundred states (its tuning service is

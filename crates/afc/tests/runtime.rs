@@ -13,7 +13,7 @@ use afc_report::{Cause, HalReport, MissRun, RunSummary};
 use serde_json::Value;
 
 mod common;
-use common::{afc, pid_of, root, u};
+use common::{afc, finish_run as finish, pid_of, root, u, wait_for_pid};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
@@ -30,26 +30,8 @@ fn spawn_run(cfg: &Path, out: &Path, args: &[&str]) -> Child {
     common::spawn_run(cfg, out, args, &[])
 }
 
-fn finish(child: Child) -> RunSummary {
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "afc run failed: {stderr}");
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
-}
-
 fn hal_report(out: &Path) -> HalReport {
     afc_report::read(&out.join("hal-report.json")).unwrap()
-}
-
-fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
-    let t = Instant::now();
-    loop {
-        if let Some(p) = pid_of(role, cfg) {
-            return p;
-        }
-        assert!(t.elapsed() < Duration::from_secs(30), "no {role} process appeared");
-        std::thread::sleep(Duration::from_millis(10));
-    }
 }
 
 fn signal(pid: i32, sig: i32) {

@@ -82,3 +82,23 @@ pub fn pid_of(role: &str, cfg: &Path) -> Option<i32> {
     }
     None
 }
+
+/// Waits for `afc run` to end successfully; its JSON summary.
+pub fn finish_run(child: Child) -> afc_report::RunSummary {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "afc run failed: {stderr}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
+}
+
+/// The pid of a role process started for `cfg`, waiting up to 30 s for it to appear.
+pub fn wait_for_pid(role: &str, cfg: &Path) -> i32 {
+    let t = std::time::Instant::now();
+    loop {
+        if let Some(p) = pid_of(role, cfg) {
+            return p;
+        }
+        assert!(t.elapsed() < std::time::Duration::from_secs(30), "no {role} process appeared");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+}
