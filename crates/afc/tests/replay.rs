@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Output};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use afc_report::RunSummary;
 use serde_json::Value;
@@ -120,7 +120,7 @@ fn a_lockstep_run_replays_bit_for_bit_and_another_gain_diverges_where_it_first_a
     let fields: Vec<&str> = first["fields"].as_array().unwrap().iter().map(|f| f["field"].as_str().unwrap()).collect();
     assert!(fields.contains(&"u") && fields.contains(&"u_fcmac"), "{fields:?}");
     assert!(!fields.contains(&"yd") && !fields.contains(&"e"), "the reference does not depend on gamma1: {fields:?}");
-    assert!(u(&d["divergent"]) > 0 && u(&d["divergent"]) <= 5000 - first_es as u64 - 1);
+    assert!(u(&d["divergent"]) > 0 && u(&d["divergent"]) < 5000 - first_es as u64);
     // A key the configuration does not accept is an error naming it (exit 2: nothing compared).
     let (code, _, stderr) = replay(&out, &["--set", "controller.gamma9=1"]);
     assert_eq!(code, 2);

@@ -304,6 +304,32 @@ fn run_metadata(path: &std::path::Path, text: &str, cfg: &Config) -> std::collec
     m
 }
 
+/// The controllers' start records and the parameter changes: what replay needs besides the
+/// commands (few messages; no CSV).
+fn replay_topics(services: &afc_ipc::Services) -> Result<(Topic<ControllerStart>, Topic<ParamChange>)> {
+    let starts = Topic::<ControllerStart> {
+        sub: services.controller_start.subscriber_builder().buffer_size(16).create().context("start subscriber")?,
+        channel: 3,
+        count: TopicCount::default(),
+        csv: None,
+        index: |_| 0,
+        seq: |_| 0,
+        time: |s, _| Some(s.t_mono_ns),
+        keeps_time: false,
+    };
+    let changes = Topic::<ParamChange> {
+        sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
+        channel: 4,
+        count: TopicCount::default(),
+        csv: None,
+        index: |c| c.index,
+        seq: |c| c.seq,
+        time: |c, _| Some(c.t_mono_ns),
+        keeps_time: false,
+    };
+    Ok((starts, changes))
+}
+
 pub fn run(args: LoggerArgs) -> Result<()> {
     signals::install();
     let text = std::fs::read_to_string(&args.role.config)
@@ -357,26 +383,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         time: |s, times| times.get(s.seq),
         keeps_time: false,
     };
-    let mut starts = Topic::<ControllerStart> {
-        sub: services.controller_start.subscriber_builder().buffer_size(16).create().context("start subscriber")?,
-        channel: 3,
-        count: TopicCount::default(),
-        csv: None,
-        index: |_| 0,
-        seq: |_| 0,
-        time: |s, _| Some(s.t_mono_ns),
-        keeps_time: false,
-    };
-    let mut changes = Topic::<ParamChange> {
-        sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
-        channel: 4,
-        count: TopicCount::default(),
-        csv: None,
-        index: |c| c.index,
-        seq: |c| c.seq,
-        time: |c, _| Some(c.t_mono_ns),
-        keeps_time: false,
-    };
+    let (mut starts, mut changes) = replay_topics(&services)?;
     let meta = run_metadata(&args.role.config, &text, &cfg);
     let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt, meta)?) } else { None };
 
