@@ -397,6 +397,8 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     let cfg = Config::parse(&String::from_utf8_lossy(&cfg_text), &args.config)?;
     let rt = &cfg.runtime;
     let period_ns = (cfg.run.sample_period * 1e9).round() as u64;
+    // The build id of the start record, read now (not at the first state).
+    let _ = afc_ipc::build_id();
     let mut law = Law::new(&cfg);
     // The adaptive state restarts from the configured initial values, or from a snapshot.
     let snapshots = Snapshots::start(&cfg, &args.out, &mut law.ctrl);

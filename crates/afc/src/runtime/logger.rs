@@ -141,6 +141,14 @@ impl LogFiles {
                 Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
             }
         };
+        // What replay needs besides the messages: the configuration, the build, and where this
+        // file stands among the logger's files (a file of a rotation is not the whole run), before
+        // any chunk: a record outside a chunk ends the chunk it follows.
+        let mut meta = self.metadata.clone();
+        meta.insert("logger_file_index".into(), self.opened_files.to_string());
+        meta.insert("logger_pid".into(), std::process::id().to_string());
+        w.write_metadata(RUN_METADATA, meta)?;
+        self.opened_files += 1;
         self.channels = [
             w.add_channel::<StateSample>("/state")?,
             w.add_channel::<CommandSample>("/command")?,
@@ -148,13 +156,6 @@ impl LogFiles {
             w.add_channel::<ControllerStart>("/controller_start")?,
             w.add_channel::<ParamChange>("/param_change")?,
         ];
-        // What replay needs besides the messages: the configuration, the build, and where this
-        // file stands among the logger's files (a file of a rotation is not the whole run).
-        let mut meta = self.metadata.clone();
-        meta.insert("logger_file_index".into(), self.opened_files.to_string());
-        meta.insert("logger_pid".into(), std::process::id().to_string());
-        w.write_metadata(RUN_METADATA, meta)?;
-        self.opened_files += 1;
         self.writer = Some(w);
         self.opened = std::time::Instant::now();
         self.files.push(path);
