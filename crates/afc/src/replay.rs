@@ -92,12 +92,31 @@ pub struct ReplaySummary {
 }
 
 /// A decoded message's fields, by name.
-type Fields = HashMap<&'static str, f64>;
-type Ints = HashMap<&'static str, u64>;
+/// A decoded message's fields of one kind, by name (a few dozen at most: a list is faster than a
+/// map to build for every message).
+#[derive(Debug, Default)]
+struct Named<T>(Vec<(&'static str, T)>);
+
+impl<T> Named<T> {
+    fn insert(&mut self, name: &'static str, v: T) {
+        self.0.push((name, v));
+    }
+}
+
+impl<T> core::ops::Index<&str> for Named<T> {
+    type Output = T;
+    fn index(&self, name: &str) -> &T {
+        // Every field of the schema is there (decoding fills the absent ones with zero).
+        &self.0.iter().find(|(n, _)| *n == name).unwrap_or_else(|| panic!("no field {name}")).1
+    }
+}
+
+type Fields = Named<f64>;
+type Ints = Named<u64>;
 
 /// Decodes a message of schema `T` into its unsigned, floating and state fields.
 fn decode<T: Described>(m: &afc_mcap::Message) -> Result<(Ints, Fields, Vec<f64>), String> {
-    let (mut ints, mut floats, mut state) = (Ints::new(), Fields::new(), Vec::new());
+    let (mut ints, mut floats, mut state) = (Ints::default(), Fields::default(), Vec::new());
     match m.channel.message_encoding.as_str() {
         "protobuf" => {
             for (name, d) in proto::decode::<T>(&m.data).map_err(|e| format!("{}: {e}", m.topic()))? {
