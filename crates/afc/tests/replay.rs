@@ -397,3 +397,24 @@ fn a_deployment_started_again_discards_the_earlier_runs_changes() {
     plain.seek(1999);
     assert_eq!(cmds[1999]["yd"].as_f64().map(f64::to_bits), Some(plain.derivatives()[0].to_bits()));
 }
+
+#[test]
+fn replay_and_set_say_what_is_wrong_with_their_arguments() {
+    // No processes: a path that is not there, a directory without a log, a deployment that is
+    // not running.
+    let (code, _, stderr) = replay(Path::new("/nonexistent/afc.mcap"), &[]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("/nonexistent/afc.mcap"), "{stderr}");
+    let (_, out, _) = test_config("empty", "");
+    std::fs::create_dir_all(&out).unwrap();
+    let (code, _, stderr) = replay(&out, &[]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("no MCAP log"), "{stderr}");
+    let (code, _, stderr) = set("rp-not-running", &["gamma1=40"]);
+    assert_eq!(code, 1);
+    assert!(stderr.contains("serves no tuning service"), "{stderr}");
+    let _ = afc_ipc::remove_deployment_domain("rp-not-running");
+    let (code, _, stderr) = set("bad/name", &["gamma1=40"]);
+    assert_eq!(code, 1);
+    assert!(stderr.contains("deployment name"), "{stderr}");
+}
