@@ -394,12 +394,19 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     ready("logger");
     super::sd_notify("READY=1");
     let mut idle_after_stop = 0;
+    let mut rounds = 0u32;
     loop {
         let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= status.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
-        any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
-        any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        // The start and change records are rare (one per controller start, one per change, each
+        // a round trip apart): looked at when the cycle topics are drained, and every 64th round
+        // of a logger that never is, rather than in every round of a busy one.
+        rounds = rounds.wrapping_add(1);
+        if !any || rounds.is_multiple_of(64) {
+            any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+            any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        }
         if signals::stop_requested() {
             // Drain what is still queued, then stop.
             if !any {
