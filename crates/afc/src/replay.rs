@@ -97,9 +97,13 @@ pub struct ReplaySummary {
 #[derive(Debug, Default)]
 struct Named<T>(Vec<(&'static str, T)>);
 
-impl<T> Named<T> {
+impl<T: Copy> Named<T> {
     fn insert(&mut self, name: &'static str, v: T) {
         self.0.push((name, v));
+    }
+
+    fn get(&self, name: &str) -> Option<T> {
+        self.0.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
     }
 }
 
@@ -200,24 +204,8 @@ fn start_of(m: &afc_mcap::Message) -> Result<ControllerStart, String> {
 
 fn change_of(m: &afc_mcap::Message) -> Result<ParamChange, String> {
     let (i, f, _) = decode::<ParamChange>(m)?;
-    Ok(ParamChange {
-        seq: i["seq"],
-        index: i["index"],
-        keys: i["keys"] as u32,
-        session: i["session"],
-        requester_uid: i["requester_uid"] as u32,
-        ref_kind: i["ref_kind"] as u32,
-        gamma1: f["gamma1"],
-        gamma2: f["gamma2"],
-        sigma1: f["sigma1"],
-        sigma2: f["sigma2"],
-        beta: f["beta"],
-        ref_amplitude: f["ref_amplitude"],
-        ref_period: f["ref_period"],
-        t_mono_ns: i["t_mono_ns"],
-        hal_pid: i["hal_pid"] as u32,
-        ..ParamChange::default()
-    })
+    crate::runtime::tune::change_from(|k| i.get(k), |k| f.get(k))
+        .ok_or_else(|| "/param_change: a field is missing".into())
 }
 
 /// The MCAP files of `path`: the file, or every `.mcap` of the directory, by name.

@@ -171,10 +171,14 @@ pub fn change_to_json(c: &ParamChange) -> String {
     afc_ipc::fields::to_json(c)
 }
 
-/// A change from its JSON object (the change list, a JSON-encoded log).
+/// A change from its JSON object (the change list).
 pub fn change_from_json(v: &serde_json::Value) -> Option<ParamChange> {
-    let u = |k: &str| v.get(k).and_then(serde_json::Value::as_u64);
-    let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+    change_from(|k| v.get(k).and_then(serde_json::Value::as_u64), |k| v.get(k).and_then(serde_json::Value::as_f64))
+}
+
+/// A change from its fields by name (`u` the unsigned ones, `f` the others): the change list's
+/// JSON and a log's messages both.
+pub fn change_from(u: impl Fn(&str) -> Option<u64>, f: impl Fn(&str) -> Option<f64>) -> Option<ParamChange> {
     Some(ParamChange {
         seq: u("seq")?,
         index: u("index")?,
