@@ -252,8 +252,13 @@ struct Topic<T: afc_ipc::Payload> {
     keeps_time: bool,
 }
 
+/// Samples a topic drains in one round of the logger's loop before the next topic's turn.
+const BATCH: usize = 256;
+
 impl<T: afc_ipc::Payload> Topic<T> {
-    /// Writes everything queued; whether there was anything.
+    /// Writes what is queued, [`BATCH`] samples at most (so that a topic that never runs dry,
+    /// as the states of a lockstep run a slow logger cannot keep up with, does not starve the
+    /// others: each loses its oldest in turn instead); whether there was anything.
     fn drain(
         &mut self,
         mcap: &mut Option<LogFiles>,
@@ -263,7 +268,11 @@ impl<T: afc_ipc::Payload> Topic<T> {
         buf: &mut String,
     ) -> Result<bool> {
         let mut any = false;
-        while let Ok(Some(sample)) = self.sub.receive() {
+        let mut n = 0;
+        while n < BATCH
+            && let Ok(Some(sample)) = self.sub.receive()
+        {
+            n += 1;
             let v: T = *sample;
             any = true;
             count(&mut self.count, (self.index)(&v));
