@@ -20,7 +20,7 @@ use std::time::Duration;
 use afc_config::Config;
 use afc_ipc::fields::{self, Described};
 use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
-use afc_ipc::{CommandSample, HalStatus, ServiceSettings, StateSample};
+use afc_ipc::{CommandSample, ControllerStart, HalStatus, ParamChange, ServiceSettings, StateSample};
 use afc_report::{LoggerReport, TopicCount};
 use afc_rt::signals;
 use anyhow::{Context, Result};
@@ -64,7 +64,11 @@ struct LogFiles {
     encoding: afc_mcap::Encoding,
     min_free: u64,
     writer: Option<afc_mcap::Writer>,
-    channels: [u16; 3],
+    channels: [u16; 5],
+    /// The run's metadata, written at the start of every file.
+    metadata: std::collections::BTreeMap<String, String>,
+    /// Files this logger has started before the current one.
+    opened_files: u32,
     opened: std::time::Instant,
     next_index: u32,
     files: Vec<PathBuf>,
@@ -84,7 +88,12 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
 }
 
 impl LogFiles {
-    fn open(dir: &std::path::Path, stem: &str, rt: &afc_config::RuntimeConfig) -> Result<LogFiles> {
+    fn open(
+        dir: &std::path::Path,
+        stem: &str,
+        rt: &afc_config::RuntimeConfig,
+        metadata: std::collections::BTreeMap<String, String>,
+    ) -> Result<LogFiles> {
         let mut l = LogFiles {
             dir: dir.into(),
             stem: stem.into(),
@@ -98,7 +107,9 @@ impl LogFiles {
             },
             min_free: rt.min_free_bytes,
             writer: None,
-            channels: [0; 3],
+            channels: [0; 5],
+            metadata,
+            opened_files: 0,
             opened: std::time::Instant::now(),
             next_index: 0,
             files: Vec::new(),
@@ -138,10 +149,20 @@ impl LogFiles {
                 Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
             }
         };
+        // What replay needs besides the messages: the configuration, the build, and where this
+        // file stands among the logger's files (a file of a rotation is not the whole run), before
+        // any chunk: a record outside a chunk ends the chunk it follows.
+        let mut meta = self.metadata.clone();
+        meta.insert("logger_file_index".into(), self.opened_files.to_string());
+        meta.insert("logger_pid".into(), std::process::id().to_string());
+        w.write_metadata(RUN_METADATA, meta)?;
+        self.opened_files += 1;
         self.channels = [
             w.add_channel::<StateSample>("/state")?,
             w.add_channel::<CommandSample>("/command")?,
             w.add_channel::<HalStatus>("/hal_status")?,
+            w.add_channel::<ControllerStart>("/controller_start")?,
+            w.add_channel::<ParamChange>("/param_change")?,
         ];
         self.writer = Some(w);
         self.opened = std::time::Instant::now();
@@ -230,7 +251,7 @@ impl CycleTimes {
 struct Topic<T: afc_ipc::Payload> {
     sub: afc_ipc::iceoryx2::port::subscriber::Subscriber<afc_ipc::iceoryx2::service::ipc::Service, T, ()>,
     /// The topic's live copy (`afc_ipc::LiveServices`): each sample taken is republished there.
-    relay: afc_ipc::iceoryx2::port::publisher::Publisher<afc_ipc::iceoryx2::service::ipc::Service, T, ()>,
+    relay: Option<afc_ipc::iceoryx2::port::publisher::Publisher<afc_ipc::iceoryx2::service::ipc::Service, T, ()>>,
     /// The channel index in the MCAP file (0 state, 1 command, 2 status).
     channel: usize,
     count: TopicCount,
@@ -263,7 +284,9 @@ impl<T: afc_ipc::Payload> Topic<T> {
             let v: T = *sample;
             any = true;
             // The live view first (a viewer that falls behind loses its own oldest samples).
-            let _ = self.relay.send_copy(v);
+            if let Some(r) = &self.relay {
+                let _ = r.send_copy(v);
+            }
             count(&mut self.count, (self.index)(&v), self.from_zero);
             let seq = (self.seq)(&v);
             let t = (self.time)(&v, times).unwrap_or_else(afc_rt::clock::now_ns);
@@ -288,9 +311,72 @@ impl<T: afc_ipc::Payload> Topic<T> {
 /// falls behind on all of them alike instead of staying on one while the others overflow.
 pub(super) const BATCH: usize = 64;
 
+/// The name of the metadata record with the run's configuration and build.
+pub const RUN_METADATA: &str = "afc.run";
+/// The version of what replay finds in a log (`format` in [`RUN_METADATA`]).
+pub const REPLAY_FORMAT: &str = "afc-replay-1";
+
+/// The run's metadata: the configuration's text (validated: the logger refuses one that is
+/// not) and fingerprint, the build, the deployment.
+fn run_metadata(path: &std::path::Path, text: &str, cfg: &Config) -> std::collections::BTreeMap<String, String> {
+    let mut m = std::collections::BTreeMap::new();
+    m.insert("format".into(), REPLAY_FORMAT.into());
+    m.insert("build_id".into(), afc_ipc::build_id().map_or_else(|| "unknown".into(), |b| format!("{b:016x}")));
+    m.insert("afc_version".into(), env!("CARGO_PKG_VERSION").into());
+    m.insert("config_path".into(), path.display().to_string());
+    m.insert("config_toml".into(), text.into());
+    m.insert("config_hash".into(), format!("{:016x}", afc_ipc::text_hash(text.as_bytes())));
+    m.insert("deployment".into(), cfg.runtime.deployment.clone());
+    m.insert("sample_period".into(), format!("{}", cfg.run.sample_period));
+    m
+}
+
+/// The controllers' start records and the parameter changes: what replay needs besides the
+/// commands (few messages; no CSV).
+fn replay_topics(services: &afc_ipc::Services) -> Result<(Topic<ControllerStart>, Topic<ParamChange>)> {
+    let starts = Topic::<ControllerStart> {
+        sub: services.controller_start.subscriber_builder().buffer_size(16).create().context("start subscriber")?,
+        relay: None,
+        from_zero: services.controller_start.dynamic_config().number_of_publishers() == 0,
+        channel: 3,
+        count: TopicCount::default(),
+        csv: None,
+        index: |_| 0,
+        seq: |_| 0,
+        time: |s, _| Some(s.t_mono_ns),
+        keeps_time: false,
+    };
+    let changes = Topic::<ParamChange> {
+        sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
+        relay: None,
+        from_zero: services.param_change.dynamic_config().number_of_publishers() == 0,
+        channel: 4,
+        count: TopicCount::default(),
+        csv: None,
+        index: |c| c.index,
+        seq: |c| c.seq,
+        time: |c, _| Some(c.t_mono_ns),
+        keeps_time: false,
+    };
+    Ok((starts, changes))
+}
+
+/// Above every best-effort process, below the loops (`realtime.logger_priority`): whatever else
+/// runs on the machine (a build, a VM) cannot starve the logger into losing samples. The policy
+/// and priority it got.
+fn above_best_effort(priority: Option<u8>) -> (String, i32) {
+    super::realtime_setup(
+        "logger",
+        &afc_rt::setup::RtRequest { fifo_priority: priority, cpu: None, lock_memory: false },
+    );
+    afc_rt::setup::current_policy()
+}
+
 pub fn run(args: LoggerArgs) -> Result<()> {
     signals::install();
-    let cfg = Config::load(&args.role.config)?;
+    let text = std::fs::read_to_string(&args.role.config)
+        .with_context(|| format!("reading {}", args.role.config.display()))?;
+    let cfg = Config::parse(&text, &args.role.config)?;
     let rt = &cfg.runtime;
     let dir = &args.role.out;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -312,7 +398,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let buffer = rt.logger_buffer;
     let mut state = Topic::<StateSample> {
         sub: services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
-        relay: live.state.publisher_builder().create().context("live state publisher")?,
+        relay: Some(live.state.publisher_builder().create().context("live state publisher")?),
         channel: 0,
         count: TopicCount::default(),
         csv: csv("state", fields::csv_header::<StateSample>(order))?,
@@ -324,7 +410,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     };
     let mut command = Topic::<CommandSample> {
         sub: services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
-        relay: live.command.publisher_builder().create().context("live command publisher")?,
+        relay: Some(live.command.publisher_builder().create().context("live command publisher")?),
         channel: 1,
         count: TopicCount::default(),
         csv: csv("command", fields::csv_header::<CommandSample>(order))?,
@@ -336,7 +422,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     };
     let mut status = Topic::<HalStatus> {
         sub: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
-        relay: live.status.publisher_builder().create().context("live status publisher")?,
+        relay: Some(live.status.publisher_builder().create().context("live status publisher")?),
         channel: 2,
         count: TopicCount::default(),
         csv: csv("hal_status", fields::csv_header::<HalStatus>(order))?,
@@ -346,14 +432,10 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         keeps_time: false,
         from_zero: services.status.dynamic_config().number_of_publishers() == 0,
     };
-    let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt)?) } else { None };
-    // Above every best-effort process, below the loops: whatever else runs on the machine (a
-    // build, a VM) cannot starve the logger into losing samples.
-    super::realtime_setup(
-        "logger",
-        &afc_rt::setup::RtRequest { fifo_priority: rt.logger_priority, cpu: None, lock_memory: false },
-    );
-    let (sched_policy, sched_priority) = afc_rt::setup::current_policy();
+    let (mut starts, mut changes) = replay_topics(&services)?;
+    let meta = run_metadata(&args.role.config, &text, &cfg);
+    let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt, meta)?) } else { None };
+    let (sched_policy, sched_priority) = above_best_effort(rt.logger_priority);
 
     let offset = realtime_offset_ns();
     let mut buf = String::with_capacity(1024);
@@ -361,10 +443,19 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     ready("logger");
     super::sd_notify("READY=1");
     let mut idle_after_stop = 0;
+    let mut rounds = 0u32;
     loop {
         let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= status.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        // The start and change records are rare (one per controller start, one per change, each
+        // a round trip apart): looked at when the cycle topics are drained, and every 64th round
+        // of a logger that never is, rather than in every round of a busy one.
+        rounds = rounds.wrapping_add(1);
+        if !any || rounds.is_multiple_of(64) {
+            any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+            any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        }
         if signals::stop_requested() {
             // Drain what is still queued, then stop.
             if !any {

@@ -7,11 +7,13 @@
 pub mod controller;
 pub mod hal;
 pub mod identify;
+pub mod law;
 pub mod logger;
 pub mod monitor;
 pub mod policy;
 pub mod progress;
 pub mod run;
+pub mod tune;
 pub mod vdrive;
 
 use std::io::Write;
