@@ -749,7 +749,7 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
     // Every live message is, byte for byte, the logged message of its topic with its seq.
     let log = std::fs::read(summary.log_path.as_deref().unwrap()).unwrap();
     let mut logged: std::collections::HashMap<(String, u64), Vec<u8>> = std::collections::HashMap::new();
-    for m in afc_mcap::read(&log).0 {
+    for m in afc_mcap::read(&log).0.into_iter().filter(|m| ["/state", "/command"].contains(&m.topic())) {
         let seq = m.value().unwrap()["seq"].as_u64().unwrap();
         logged.insert((m.topic().to_string(), seq), m.data.clone());
     }
