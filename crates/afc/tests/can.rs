@@ -75,10 +75,16 @@ fn logged(run: &RunSummary) -> (HashMap<u64, Vec<f64>>, HashMap<u64, f64>) {
     for m in afc_mcap::read(&std::fs::read(path).unwrap()).0 {
         let v: Value = m.value().unwrap();
         let Some(seq) = v["seq"].as_u64() else { continue };
-        if let Some(a) = v["x"].as_array() {
-            x.insert(seq, a.iter().map(|f| f.as_f64().unwrap()).collect());
-        } else if let Some(c) = v["u"].as_f64() {
-            cmd.insert(seq, c);
+        // By topic: a command carries the state it answered (`x`) too.
+        match m.topic() {
+            "/state" => {
+                let a = v["x"].as_array().expect("a state's x");
+                x.insert(seq, a.iter().map(|f| f.as_f64().unwrap()).collect());
+            }
+            "/command" => {
+                cmd.insert(seq, v["u"].as_f64().expect("a command's u"));
+            }
+            _ => {}
         }
     }
     (x, cmd)
@@ -335,7 +341,7 @@ fn missing_tpdos_get_the_safe_reaction_after_the_allowed_cycles() {
     let mut flags = HashMap::new();
     for m in afc_mcap::read(&std::fs::read(run.log_path.as_deref().unwrap()).unwrap()).0 {
         let v: Value = m.value().unwrap();
-        if let (Some(seq), Some(_), Some(fl)) = (v["seq"].as_u64(), v["x"].as_array(), v["hal_flags"].as_u64()) {
+        if let ("/state", Some(seq), Some(fl)) = (m.topic(), v["seq"].as_u64(), v["hal_flags"].as_u64()) {
             flags.insert(seq, fl as u32 & afc_ipc::hal_flags::MEASUREMENT_HELD != 0);
         }
     }
@@ -360,7 +366,7 @@ fn a_short_tpdo_gap_marks_its_cycles_and_the_one_after_as_held() {
     let mut flags = HashMap::new();
     for m in afc_mcap::read(&std::fs::read(run.log_path.as_deref().unwrap()).unwrap()).0 {
         let v: Value = m.value().unwrap();
-        if let (Some(seq), Some(_), Some(fl)) = (v["seq"].as_u64(), v["x"].as_array(), v["hal_flags"].as_u64()) {
+        if let ("/state", Some(seq), Some(fl)) = (m.topic(), v["seq"].as_u64(), v["hal_flags"].as_u64()) {
             flags.insert(seq, fl as u32 & afc_ipc::hal_flags::MEASUREMENT_HELD != 0);
         }
     }
