@@ -331,14 +331,15 @@ mod tests {
 
     #[test]
     fn a_frame_handed_to_the_controller_is_sent_and_the_newer_follows_it() {
-        // 10 kbit/s, no latency; the answers' SYNC is a second ago, so they are ready (handed to
-        // the controller) at once, but a long frame holds the bus.
+        // 10 kbit/s, no latency; two SYNCs' answers, both SYNCs a second ago, so the first is
+        // ready (handed to the controller) at once, but a long frame holds the bus.
         let mut w = Wire::new(10_000, Duration::ZERO);
-        let sync = Instant::now() - Duration::from_secs(1);
+        let first = Instant::now() - Duration::from_secs(1);
+        let second = first + Duration::from_millis(20);
         let now = Instant::now();
         w.seen(now, 0x601, &[0; 8]);
-        w.answer(sync, 0x181, &[1; 8]);
-        w.answer(sync, 0x181, &[2; 8]);
+        w.answer(first, 0x181, &[1; 8]);
+        w.answer(second, 0x181, &[2; 8]);
         assert_eq!(w.overruns, 0, "the first was handed over: not overwritten");
         let far = now + Duration::from_secs(5);
         assert_eq!(w.pop_due(far).map(|f| f.1[0]), Some(1), "the stale one first");
