@@ -148,21 +148,65 @@ impl Bus {
     /// frame's echo the time is when the echo came back: on a controller whose driver echoes at
     /// transmission complete (IFF_ECHO) the end of the frame on the wire, otherwise when it was
     /// queued. See [`crate::master::attribute`] for what each clock can tell.
-    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, Stamp)>> {
-        // recvmsg with the SO_TIMESTAMPING control message (stack buffers only).
-        match self.sock.read_frame_with_timestamps() {
-            Ok((f, ts)) => {
-                let sw = ts
-                    .sw
-                    .or(ts.socket)
-                    .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-                    .map_or(0, |d| d.as_nanos() as u64);
-                let hw = ts.hw.map_or(0, |d| d.as_nanos() as u64);
-                Ok(Some((Self::convert(&f), Stamp { sw, hw })))
-            }
-            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => Ok(None),
-            Err(e) => Err(e),
+    ///
+    /// The flag is the kernel's MSG_CONFIRM: the frame is this socket's own, come back (the echo
+    /// of a frame it sent), not another node's with the same identifier.
+    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, Stamp, bool)>> {
+        // recvmsg with the SO_TIMESTAMPING control message, on stack buffers only.
+        let mut frame = socketcan::frame::can_frame_default();
+        let mut iov = libc::iovec {
+            iov_base: (&raw mut frame).cast::<libc::c_void>(),
+            iov_len: std::mem::size_of::<libc::can_frame>(),
+        };
+        // Room for SCM_TIMESTAMPING (three timespecs) and SCM_TIMESTAMPNS, 8-byte aligned as
+        // cmsghdr needs.
+        let mut ctrl = [0u64; 16];
+        // SAFETY: msghdr is plain data, valid all zero.
+        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+        msg.msg_iov = &raw mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = ctrl.as_mut_ptr().cast();
+        msg.msg_controllen = std::mem::size_of_val(&ctrl);
+        // SAFETY: `msg` points at `iov` and `ctrl`, which outlive the call, with their sizes.
+        let n = unsafe { libc::recvmsg(self.sock.as_raw_fd(), &raw mut msg, libc::MSG_DONTWAIT) };
+        if n < 0 {
+            let e = io::Error::last_os_error();
+            return match e.kind() {
+                io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted => Ok(None),
+                _ => Err(e),
+            };
         }
+        if n as usize != std::mem::size_of::<libc::can_frame>() {
+            return Err(io::Error::new(io::ErrorKind::InvalidData, format!("a {n}-byte CAN frame")));
+        }
+        let mut at = Stamp::default();
+        // SAFETY: the kernel filled `msg`'s control buffer; the CMSG_* walk stays inside it.
+        let mut c = unsafe { libc::CMSG_FIRSTHDR(&raw const msg) };
+        while !c.is_null() {
+            // SAFETY: `c` is a header inside the control buffer (CMSG_FIRSTHDR / CMSG_NXTHDR).
+            let (level, kind, len) = unsafe { ((*c).cmsg_level, (*c).cmsg_type, (*c).cmsg_len) };
+            // SAFETY: as above; the data follow the header.
+            let data = unsafe { libc::CMSG_DATA(c) };
+            let want = |k: usize| {
+                // SAFETY: CMSG_LEN is arithmetic.
+                len >= unsafe { libc::CMSG_LEN((k * std::mem::size_of::<libc::timespec>()) as u32) } as usize
+            };
+            let ns = |t: libc::timespec| (t.tv_sec as u64).saturating_mul(1_000_000_000) + t.tv_nsec as u64;
+            if level == libc::SOL_SOCKET && kind == libc::SO_TIMESTAMPING && want(3) {
+                // scm_timestamping: software, (legacy), hardware.
+                // SAFETY: the message holds three timespecs (checked by its length).
+                let t = unsafe { std::ptr::read_unaligned(data.cast::<[libc::timespec; 3]>()) };
+                at.sw = ns(t[0]);
+                at.hw = ns(t[2]);
+            } else if level == libc::SOL_SOCKET && kind == libc::SO_TIMESTAMPNS && want(1) && at.sw == 0 {
+                // SAFETY: the message holds one timespec (checked by its length).
+                at.sw = ns(unsafe { std::ptr::read_unaligned(data.cast::<libc::timespec>()) });
+            }
+            // SAFETY: `c` is inside `msg`'s control buffer.
+            c = unsafe { libc::CMSG_NXTHDR(&raw const msg, c) };
+        }
+        let own = msg.msg_flags & libc::MSG_CONFIRM != 0;
+        Ok(Some((Self::convert(&CanFrame::from(frame)), at, own)))
     }
 
     /// Whether the interface reports hardware receive timestamps (ethtool's timestamping info).
@@ -271,6 +315,21 @@ impl Bus {
         let until = std::time::Instant::now() + timeout;
         loop {
             if let Some(f) = self.try_recv()? {
+                return Ok(Some(f));
+            }
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            self.wait_readable(left.as_nanos() as u64)?;
+        }
+    }
+
+    /// As [`Bus::recv`], with the times and the own-frame flag of [`Bus::try_recv_stamped`].
+    pub fn recv_stamped(&self, timeout: Duration) -> io::Result<Option<(Received, Stamp, bool)>> {
+        let until = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(f) = self.try_recv_stamped()? {
                 return Ok(Some(f));
             }
             let left = until.saturating_duration_since(std::time::Instant::now());

@@ -715,6 +715,39 @@ fn tpdos_sooner_than_the_bus_allows_are_dropped_as_late() {
     assert_eq!(hal.last_fault(), None);
 }
 
+/// Another node's SYNC on the bus (CiA 301 allows one producer; a second master, or a drive
+/// configured as producer, breaks that): the master counts every SYNC frame for which none of its
+/// own was owed an echo, never takes one for its echo, and the boot says so. The virtual drive
+/// answers the foreign SYNCs too, as a real one would: those answers come outside the master's
+/// cycles and change no cycle's measurement.
+#[test]
+fn a_sync_from_another_node_is_never_taken_for_the_masters_echo() {
+    need_vcan0();
+    let n = node();
+    let _drive = DriveThread::start(n);
+    let other = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    let mut hal = CanHal::open(settings(n, true)).unwrap();
+    // Queued on the master's socket before the walk's first cycle.
+    other.send(cob::SYNC, &[]).unwrap();
+    hal.activate().unwrap();
+    assert_eq!(hal.counters().unowed_syncs, 1, "{:?}", hal.counters());
+    assert!(hal.boot_warnings().iter().any(|w| w.contains("another node produces SYNC")), "{:?}", hal.boot_warnings());
+    let mut m = Measurement::default();
+    for k in 0..60 {
+        if k % 10 == 5 {
+            // Between two cycles, with time for the drive's answers to come back.
+            other.send(cob::SYNC, &[]).unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        hal.read(k, &mut m).unwrap_or_else(|e| panic!("cycle {k}: {e}"));
+        hal.write(k, 0.0).unwrap();
+    }
+    let c = *hal.counters();
+    assert_eq!(c.unowed_syncs, 7, "{c:?}");
+    assert_eq!((c.late_echoes, c.echoes_written_off, c.no_echo_cycles), (0, 0, 0), "{c:?}");
+    assert_eq!(hal.last_fault(), None, "{c:?}");
+}
+
 // ---- Units and polarity ------------------------------------------------------------------------
 
 /// A PD position loop in lockstep to 1 rad against a drive `adjust`ed so, with a master of

@@ -24,6 +24,11 @@
 //!   queued: SYNC is then on the wire at least its own frame time later.
 //! - Without an echo nothing tells when SYNC left (it may wait behind other frames in the
 //!   adapter): the cycle uses none of the TPDOs that waited for it.
+//! - An echo that comes back only after the next SYNC was sent is the earlier SYNC's, and taken
+//!   for the later one's it would let the earlier SYNC's answers pass as fresh: [`Echoes`] counts
+//!   the SYNCs still owed an echo, and only the one that settles the count is this cycle's.
+
+use std::time::{Duration, Instant};
 
 /// When a frame was received: the kernel's software time (CLOCK_REALTIME, ns) and the
 /// controller's hardware time (its own clock, ns). 0: not given.
@@ -123,9 +128,107 @@ impl Rule {
     }
 }
 
+/// The SYNCs the kernel took whose echo has not come back. Echoes come back in the order the
+/// SYNCs were sent, so while more than one is owed an echo is an earlier SYNC's.
+#[derive(Debug, Clone, Copy)]
+pub struct Echoes {
+    owed: u32,
+    /// When the count last moved (a SYNC sent with none owed, or an echo back).
+    moved: Instant,
+}
+
+/// What a frame on the SYNC identifier is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EchoOf {
+    /// The echo of the last SYNC sent.
+    Last,
+    /// The echo of an earlier SYNC, come back after a later one was sent.
+    Earlier,
+    /// None of ours was owed an echo: another node's SYNC, or the echo of one written off.
+    NotOurs,
+}
+
+impl Echoes {
+    pub fn new(now: Instant) -> Echoes {
+        Echoes { owed: 0, moved: now }
+    }
+
+    /// The kernel took a SYNC.
+    pub fn sent(&mut self, now: Instant) {
+        if self.owed == 0 {
+            self.moved = now;
+        }
+        self.owed = self.owed.saturating_add(1);
+    }
+
+    /// A frame on the SYNC identifier came back.
+    pub fn echo(&mut self, now: Instant) -> EchoOf {
+        let of = match self.owed {
+            0 => return EchoOf::NotOurs,
+            1 => EchoOf::Last,
+            _ => EchoOf::Earlier,
+        };
+        self.owed -= 1;
+        self.moved = now;
+        of
+    }
+
+    /// Echoes owed for longer than `after` with none coming back are not coming (the adapter
+    /// dropped the SYNCs from its queue, as a bus-off restart does): until they are written off
+    /// every echo counts as an earlier SYNC's. Returns how many were written off.
+    pub fn write_off(&mut self, now: Instant, after: Duration) -> u32 {
+        if self.owed == 0 || now.saturating_duration_since(self.moved) <= after {
+            return 0;
+        }
+        std::mem::take(&mut self.owed)
+    }
+
+    pub fn owed(&self) -> u32 {
+        self.owed
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_echo_that_comes_back_after_the_next_sync_is_the_earlier_ones() {
+        let t0 = Instant::now();
+        let mut e = Echoes::new(t0);
+        // In step: each SYNC's echo comes back in its cycle.
+        for _ in 0..3 {
+            e.sent(t0);
+            assert_eq!(e.echo(t0), EchoOf::Last);
+        }
+        // SYNC N's echo misses its cycle; SYNC N+1 is sent before it comes back.
+        e.sent(t0);
+        e.sent(t0);
+        assert_eq!(e.echo(t0), EchoOf::Earlier, "N's echo is not N+1's reference");
+        assert_eq!(e.echo(t0), EchoOf::Last, "N+1's echo is");
+        assert_eq!(e.owed(), 0);
+        // A SYNC frame with nothing owed is another producer's.
+        assert_eq!(e.echo(t0), EchoOf::NotOurs);
+        assert_eq!(e.owed(), 0, "and does not move the count");
+    }
+
+    #[test]
+    fn lost_echoes_are_written_off_only_when_none_came_back_for_the_whole_time() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        let mut e = Echoes::new(t0);
+        e.sent(t0);
+        e.sent(t0 + ms(1));
+        assert_eq!(e.write_off(t0 + ms(300), ms(300)), 0, "not yet");
+        // One comes back: the clock restarts from it.
+        assert_eq!(e.echo(t0 + ms(200)), EchoOf::Earlier);
+        assert_eq!(e.write_off(t0 + ms(450), ms(300)), 0);
+        e.sent(t0 + ms(450));
+        assert_eq!(e.write_off(t0 + ms(501), ms(300)), 2, "silent for more than 300 ms");
+        assert_eq!(e.owed(), 0);
+        e.sent(t0 + ms(600));
+        assert_eq!(e.echo(t0 + ms(600)), EchoOf::Last, "in step again");
+    }
 
     const US: u64 = 1_000;
     /// 1 Mbit/s: SYNC 44 bits at least, an 8-byte TPDO 111.

@@ -31,7 +31,7 @@ impl CanHal {
             }
             // Wake at least every heartbeat period, so the heartbeat goes on during long waits.
             let wait = left.min(Duration::from_millis(self.s.can.heartbeat_ms as u64));
-            let Some(f) = self.bus.recv(wait).map_err(io_err)? else { continue };
+            let Some((f, ts, own)) = self.bus.recv_stamped(wait).map_err(io_err)? else { continue };
             if let Received::Data { id, len, data } = f
                 && id == cob::SDO_TX + self.s.can.node as u32
             {
@@ -47,7 +47,7 @@ impl CanHal {
                     _ => self.counters.unexpected_sdo += 1,
                 }
             } else {
-                self.handle_outside_cycle(f, Default::default());
+                self.handle_outside_cycle(f, ts, own);
             }
         }
     }
@@ -87,14 +87,20 @@ impl CanHal {
                 return Ok(false);
             }
             let wait = left.min(Duration::from_millis(self.s.can.heartbeat_ms as u64));
-            if let Some(Received::Data { id, len: 1, data }) = self.bus.recv(wait).map_err(io_err)?
-                && id == cob::HEARTBEAT + n
-                && data[0] & 0x7F == state
-            {
-                // The state the walk looks at: without this, a heartbeat seen during the SDO
-                // configuration (pre-operational) would make it boot the drive again.
-                self.drive_nmt = data[0];
-                return Ok(true);
+            match self.bus.recv_stamped(wait).map_err(io_err)? {
+                Some((Received::Data { id, len: 1, data }, ..))
+                    if id == cob::HEARTBEAT + n && data[0] & 0x7F == state =>
+                {
+                    // The state the walk looks at: without this, a heartbeat seen during the SDO
+                    // configuration (pre-operational) would make it boot the drive again.
+                    self.drive_nmt = data[0];
+                    return Ok(true);
+                }
+                // A SYNC echo still counts (see `attribute::Echoes`); nothing else matters here.
+                Some((f @ Received::Data { id, .. }, ts, own)) if id == self.s.can.sync_id => {
+                    self.handle_outside_cycle(f, ts, own);
+                }
+                _ => {}
             }
         }
     }
@@ -111,14 +117,14 @@ impl CanHal {
                 if left.is_zero() {
                     break;
                 }
-                match self.bus.recv(left).map_err(io_err)? {
-                    Some(Received::Data { id, len: 1, data }) if id == cob::HEARTBEAT + n => {
+                match self.bus.recv_stamped(left).map_err(io_err)? {
+                    Some((Received::Data { id, len: 1, data }, ..)) if id == cob::HEARTBEAT + n => {
                         self.guard_answer(data[0]);
                         if data[0] & 0x7F == state {
                             return Ok(true);
                         }
                     }
-                    Some(f) => self.handle_outside_cycle(f, Default::default()),
+                    Some((f, ts, own)) => self.handle_outside_cycle(f, ts, own),
                     None => {}
                 }
             }

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use afc_hal::{MAX_STATE, Measurement};
 
-use super::attribute::{Clock, Stamp, Verdict};
+use super::attribute::{Clock, EchoOf, Stamp, Verdict};
 use super::{CanHal, MasterFault, take};
 use crate::bus::Received;
 use crate::{DriveState, Emcy, NmtState, Tpdo1, Tpdo2, cob, decode_heartbeat};
@@ -18,7 +18,8 @@ const INTERNAL_LIMIT: u16 = 1 << 11;
 const FOLLOWING: u16 = 1 << 12;
 
 impl CanHal {
-    /// Handles one received frame (received at `ts`, the kernel's times); TPDOs of this cycle go
+    /// Handles one received frame (received at `ts`, the kernel's times; `own`: the echo of a
+    /// frame this socket sent, by the kernel's MSG_CONFIRM); TPDOs of this cycle go
     /// into `t1`/`t2`. In a cycle's wait, a TPDO that comes before the SYNC's echo waits for it
     /// (adapters that batch hand answers over before the echo): it is judged once the echo is
     /// back, and not used when the wait ends without it.
@@ -26,6 +27,7 @@ impl CanHal {
         &mut self,
         f: Received,
         ts: Stamp,
+        own: bool,
         t1: &mut Option<Tpdo1>,
         t2: &mut Option<Tpdo2>,
         in_cycle: bool,
@@ -43,13 +45,29 @@ impl CanHal {
             // The echo of our own guard request; the kernel filter passes no other remote frame.
             Received::Remote { id } if id == cob::HEARTBEAT + n => {}
             Received::Remote { .. } => self.counters.foreign_frames += 1,
+            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && !own => {
+                // Another node's SYNC (the kernel marks our own echoes): never a reference.
+                self.counters.unowed_syncs += 1;
+            }
             Received::Data { id, len: 0, .. } if id == self.s.can.sync_id => {
-                // Our SYNC's echo: the time this cycle's answers are measured from. (Without the
-                // socket's MSG_CONFIRM flag an echo cannot be told from another producer's SYNC;
-                // one echo that comes back only after its cycle is ignored.)
-                // An echo stamped before this SYNC was sent is an earlier SYNC's, come back late.
+                // Echoes come back in the order the SYNCs were sent: while more than one is owed,
+                // this is an earlier SYNC's, come back after its cycle, and its TPDOs must not
+                // pass as this cycle's.
+                let ours = match self.echoes.echo(Instant::now()) {
+                    EchoOf::Last => true,
+                    EchoOf::Earlier => {
+                        self.counters.late_echoes += 1;
+                        false
+                    }
+                    EchoOf::NotOurs => {
+                        self.counters.unowed_syncs += 1;
+                        false
+                    }
+                };
+                // The last owed echo is this cycle's SYNC's only while the cycle waits for it
+                // (and one stamped before this SYNC was sent cannot be).
                 let stale = ts.sw != 0 && ts.sw < self.sync.sent_sw;
-                if in_cycle && self.sync.echo.is_none() && !stale {
+                if ours && in_cycle && self.sync.echo.is_none() && !stale {
                     self.sync.echo = Some(ts);
                     self.judge_waiting(t1, t2);
                 }
@@ -135,7 +153,7 @@ impl CanHal {
     fn judge_waiting(&mut self, t1: &mut Option<Tpdo1>, t2: &mut Option<Tpdo2>) {
         self.holding = false;
         for (f, ts) in std::mem::take(&mut self.waiting).into_iter().flatten() {
-            self.handle(f, ts, t1, t2, true);
+            self.handle(f, ts, false, t1, t2, true);
         }
     }
 
@@ -191,15 +209,15 @@ impl CanHal {
     }
 
     /// A frame received outside a cycle's wait: a TPDO there is a duplicate or late.
-    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: Stamp) {
+    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: Stamp, own: bool) {
         let (mut t1, mut t2) = (None, None);
-        self.handle(f, ts, &mut t1, &mut t2, false);
+        self.handle(f, ts, own, &mut t1, &mut t2, false);
     }
 
     /// Everything queued before this cycle's SYNC.
     pub(super) fn drain(&mut self) {
-        while let Ok(Some((f, ts))) = self.bus.try_recv_stamped() {
-            self.handle_outside_cycle(f, ts);
+        while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
+            self.handle_outside_cycle(f, ts, own);
         }
     }
 
@@ -210,19 +228,21 @@ impl CanHal {
         self.sync = Default::default();
         self.waiting = Default::default();
         self.holding = false;
+        self.write_off_echoes();
         if !self.silenced {
             self.holding = true;
             self.sync.sent_sw = realtime_ns();
             if self.send(self.s.can.sync_id, &[]) {
                 self.counters.syncs_sent += 1;
+                self.echoes.sent(Instant::now());
             }
         }
         let wait = self.s.tpdo_wait();
         let start = Instant::now();
         let (mut t1, mut t2) = (None, None);
         while t1.is_none() || t2.is_none() {
-            while let Ok(Some((f, ts))) = self.bus.try_recv_stamped() {
-                self.handle(f, ts, &mut t1, &mut t2, true);
+            while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
+                self.handle(f, ts, own, &mut t1, &mut t2, true);
             }
             if t1.is_some() && t2.is_some() {
                 break;
@@ -270,6 +290,15 @@ impl CanHal {
                 false
             }
         }
+    }
+
+    /// Echoes owed with none coming back for the drive's silence time (at least 250 ms) are not
+    /// coming: until they are written off every cycle's echo counts as an earlier SYNC's and no
+    /// TPDO is used, so by then the loop has long reacted to the missing TPDOs.
+    fn write_off_echoes(&mut self) {
+        let after = self.drive_silence().max(std::time::Duration::from_millis(250));
+        let n = self.echoes.write_off(Instant::now(), after);
+        self.counters.echoes_written_off += u64::from(n);
     }
 
     fn count_status_bits(&mut self) {

@@ -140,6 +140,20 @@ pub struct Counters {
     /// TPDOs dropped in those cycles.
     #[serde(default)]
     pub unattributed_tpdos: u64,
+    /// Echoes of an earlier SYNC of ours that came back after a later one was sent (echoes come
+    /// back in order, so as many are skipped as SYNCs are still owed one): never a reference.
+    #[serde(default)]
+    pub late_echoes: u64,
+    /// Frames on the SYNC identifier while no SYNC of ours was owed an echo: another node's
+    /// SYNC (CiA 301 allows one producer per bus), or the echo of one written off. Never a
+    /// reference.
+    #[serde(default)]
+    pub unowed_syncs: u64,
+    /// SYNCs whose echo was written off: none came back for the drive's silence time (the
+    /// adapter flushed its queue, as after a bus-off restart). The cycles until then used none of
+    /// their TPDOs.
+    #[serde(default)]
+    pub echoes_written_off: u64,
     /// The drive's latency as the timestamps show it, in `can.drive_min_latency_us`'s terms: the
     /// shortest and longest time from SYNC's end to a kept TPDO1, less TPDO1's own frame time
     /// on the software clock (the hardware clock's bound leaves it out), ns. The hardware
@@ -229,6 +243,8 @@ pub struct CanHal {
     sync: attribute::SyncMark,
     /// Whether TPDOs of this cycle wait for the SYNC's echo before they are judged.
     holding: bool,
+    /// The SYNCs the kernel took whose echo has not come back.
+    echoes: attribute::Echoes,
     /// The TPDOs that came before the echo (a batching adapter's order), with their times.
     waiting: [Option<(crate::bus::Received, attribute::Stamp)>; 4],
     /// How a TPDO is told from one that answers an earlier SYNC.
@@ -358,6 +374,7 @@ impl CanHal {
             last_toggle: None,
             sync: Default::default(),
             holding: false,
+            echoes: attribute::Echoes::new(Instant::now()),
             waiting: Default::default(),
             rule,
             hw_stamps,
@@ -505,7 +522,7 @@ impl CanHal {
         let rpdo = cob::RPDO1 + self.s.can.node as u32;
         let start = Instant::now();
         loop {
-            while let Ok(Some(f)) = self.bus.try_recv() {
+            while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
                 if let Received::Data { id, len, data } = f
                     && id == rpdo
                 {
@@ -514,7 +531,7 @@ impl CanHal {
                     }
                     continue;
                 }
-                self.handle_outside_cycle(f, Default::default());
+                self.handle_outside_cycle(f, ts, own);
             }
             let left = self.s.lockstep_wait.saturating_sub(start.elapsed());
             if left.is_zero() {
@@ -559,6 +576,12 @@ impl Hal for CanHal {
             self.warn(format!(
                 "TPDOs are judged on software timestamps ({}): a TPDO of an earlier SYNC is told apart only when it came before this SYNC's echo; can.timestamp_allowance_us makes the check strict where the adapter does not batch",
                 if self.hw_stamps { "the adapter stamps received frames but not SYNC's echo" } else { "the adapter gives no hardware timestamps" }
+            ));
+        }
+        if self.counters.unowed_syncs > 0 {
+            self.warn(format!(
+                "{} SYNC frames came that were not ours while the walk ran: another node produces SYNC on this bus (only one may), and one of its SYNCs can be taken for our echo",
+                self.counters.unowed_syncs
             ));
         }
         if self.counters.no_echo_cycles > 0 {
