@@ -618,7 +618,10 @@ fn a_command_beyond_the_hals_torque_limit_gets_the_safe_reaction() {
 #[test]
 fn a_hung_loop_falls_silent_and_the_drive_removes_the_torque() {
     let _g = serial();
-    let (cfg, out) = test_config("vcan-servo-50hz", "hung", &[], "");
+    // The axis held at zero: the test is of the stall, and a step (the config's square wave)
+    // with the emulated guest's extra samples of delay can run the 50 Hz gains away before the
+    // stall comes (InvalidCommand at cycle 60, seen once).
+    let (cfg, out) = test_config("vcan-servo-50hz", "hung", &[("high = 1.0", "high = 0.0")], "");
     let dump = Candump::start(out.with_file_name("candump.log"));
     // 50 Hz: cycle 100 is 2 s in; the stall (3 s) outlasts the consumer's 1 s.
     let run = finish(spawn_run(&cfg, &out, &["--duration", "6", "--inject-hal-stall", "100:3000"], &[]), false);

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use std::os::fd::AsRawFd;
 
-use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, SocketOptions, StandardId};
+use socketcan::{CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, SocketOptions, StandardId};
 
 use crate::frames::{check_node, cob};
 use crate::master::attribute::Stamp;
@@ -28,11 +28,59 @@ pub enum Received {
     Remote {
         id: u32,
     },
+    /// A frame with a 29-bit identifier (CAN 2.0B: J1939 and the like on a mixed bus): no
+    /// CANopen frame of ours, whatever its low 11 bits say.
+    Extended {
+        id: u32,
+    },
+}
+
+/// Who sent a received frame, by the kernel's flags on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Origin {
+    /// This socket (MSG_CONFIRM): the echo of a frame it sent.
+    Own,
+    /// Another socket on this computer (MSG_DONTROUTE without MSG_CONFIRM).
+    Local,
+    /// Another node on the bus.
+    Remote,
 }
 
 #[derive(Debug)]
 pub struct Bus {
     sock: CanSocket,
+    /// The kernel's count of frames dropped on this socket's full receive queue (SO_RXQ_OVFL),
+    /// as the last frame read reported it.
+    dropped: std::sync::atomic::AtomicU32,
+}
+
+/// A kernel filter that passes exactly the standard (11-bit) frame `id`, data or remote: the
+/// extended-frame flag is in the mask, so a 29-bit frame with the same low bits does not pass.
+fn std_filter(id: u32) -> libc::can_filter {
+    libc::can_filter { can_id: id & 0x7FF, can_mask: 0x7FF | libc::CAN_EFF_FLAG }
+}
+
+/// Sets the socket's kernel filters (no allocation).
+fn set_filters(sock: &CanSocket, filters: &[libc::can_filter]) -> io::Result<()> {
+    // SAFETY: `filters` is a valid slice of can_filter, its length in bytes given with it.
+    let r = unsafe {
+        libc::setsockopt(
+            sock.as_raw_fd(),
+            libc::SOL_CAN_RAW,
+            libc::CAN_RAW_FILTER,
+            filters.as_ptr().cast(),
+            std::mem::size_of_val(filters) as libc::socklen_t,
+        )
+    };
+    if r < 0 { Err(io::Error::last_os_error()) } else { Ok(()) }
+}
+
+/// The interface index of `iface` (for [`Bus::open_master_at`]).
+pub fn ifindex(iface: &str) -> io::Result<u32> {
+    let name = std::ffi::CString::new(iface).map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e))?;
+    // SAFETY: `name` is a valid NUL-terminated string.
+    let i = unsafe { libc::if_nametoindex(name.as_ptr()) };
+    if i == 0 { Err(io::Error::last_os_error()) } else { Ok(i) }
 }
 
 /// Whether `iface`'s driver echoes sent frames itself at transmission complete (IFF_ECHO in its
@@ -119,16 +167,39 @@ impl Bus {
     /// With `echo_rpdo` it also receives its own RPDO1 back once the kernel has delivered it to
     /// every socket on the bus (lockstep orders SYNC after it).
     pub fn open_master_with(iface: &str, node: u8, sync_id: u32, echo_rpdo: bool) -> io::Result<Bus> {
-        let node = check_node(node).map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, format!("{e:?}")))?;
-        let sock = CanSocket::open(iface)?;
-        let mut filters: Vec<CanFilter> = master_filter_ids(node).iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
-        filters.push(CanFilter::new(sync_id & 0x7FF, 0x7FF));
-        if echo_rpdo {
-            filters.push(CanFilter::new(cob::RPDO1 + node as u32, 0x7FF));
+        Self::open_master_at(ifindex(iface)?, node, sync_id, echo_rpdo)
+    }
+
+    /// As [`Bus::open_master_with`], by interface index: allocates nothing, so a master can open
+    /// its socket again from its cycle (to start its SYNC echoes afresh).
+    pub fn open_master_at(ifindex: u32, node: u8, sync_id: u32, echo_rpdo: bool) -> io::Result<Bus> {
+        let node = check_node(node).map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "node id"))?;
+        let sock = CanSocket::open_iface(ifindex)?;
+        let ids = master_filter_ids(node);
+        let mut filters = [std_filter(sync_id); 7];
+        for (f, &id) in filters.iter_mut().zip(&ids) {
+            *f = std_filter(id);
         }
+        filters[6] = std_filter(cob::RPDO1 + node as u32);
         sock.set_recv_own_msgs(true)?;
-        sock.set_filters(&filters)?;
+        set_filters(&sock, &filters[..if echo_rpdo { 7 } else { 6 }])?;
         sock.set_error_filter_accept_all()?;
+        // The count of frames the kernel dropped on this socket comes with each frame: a lost
+        // SYNC echo must not go unnoticed.
+        let on: libc::c_int = 1;
+        // SAFETY: SO_RXQ_OVFL takes an int, given by pointer with its size.
+        let r = unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RXQ_OVFL,
+                (&raw const on).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if r < 0 {
+            return Err(io::Error::last_os_error());
+        }
         sock.set_nonblocking(true)?;
         // Software receive times always; the controller's own where it stamps frames (most
         // PCIe and USB adapters do, on received frames and on echoes alike).
@@ -149,18 +220,18 @@ impl Bus {
     /// transmission complete (IFF_ECHO) the end of the frame on the wire, otherwise when it was
     /// queued. See [`crate::master::attribute`] for what each clock can tell.
     ///
-    /// The flag is the kernel's MSG_CONFIRM: the frame is this socket's own, come back (the echo
-    /// of a frame it sent), not another node's with the same identifier.
-    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, Stamp, bool)>> {
+    /// Who sent it comes from the kernel's flags: this socket (MSG_CONFIRM: the echo of a frame
+    /// it sent), another socket on this computer, or another node.
+    pub fn try_recv_stamped(&self) -> io::Result<Option<(Received, Stamp, Origin)>> {
         // recvmsg with the SO_TIMESTAMPING control message, on stack buffers only.
         let mut frame = socketcan::frame::can_frame_default();
         let mut iov = libc::iovec {
             iov_base: (&raw mut frame).cast::<libc::c_void>(),
             iov_len: std::mem::size_of::<libc::can_frame>(),
         };
-        // Room for SCM_TIMESTAMPING (three timespecs) and SCM_TIMESTAMPNS, 8-byte aligned as
-        // cmsghdr needs.
-        let mut ctrl = [0u64; 16];
+        // Room for SCM_TIMESTAMPING (three timespecs, 64 bytes), SO_RXQ_OVFL (24) and
+        // SCM_TIMESTAMPNS (32), 8-byte aligned as cmsghdr needs.
+        let mut ctrl = [0u64; 24];
         // SAFETY: msghdr is plain data, valid all zero.
         let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
         msg.msg_iov = &raw mut iov;
@@ -201,12 +272,36 @@ impl Bus {
             } else if level == libc::SOL_SOCKET && kind == libc::SO_TIMESTAMPNS && want(1) && at.sw == 0 {
                 // SAFETY: the message holds one timespec (checked by its length).
                 at.sw = ns(unsafe { std::ptr::read_unaligned(data.cast::<libc::timespec>()) });
+            } else if level == libc::SOL_SOCKET
+                && kind == libc::SO_RXQ_OVFL
+                // SAFETY: CMSG_LEN is arithmetic.
+                && len >= unsafe { libc::CMSG_LEN(4) } as usize
+            {
+                // SAFETY: the message holds a u32 (checked by its length).
+                let d = unsafe { std::ptr::read_unaligned(data.cast::<u32>()) };
+                self.dropped.store(d, std::sync::atomic::Ordering::Relaxed);
             }
             // SAFETY: `c` is inside `msg`'s control buffer.
             c = unsafe { libc::CMSG_NXTHDR(&raw const msg, c) };
         }
-        let own = msg.msg_flags & libc::MSG_CONFIRM != 0;
-        Ok(Some((Self::convert(&CanFrame::from(frame)), at, own)))
+        if msg.msg_flags & libc::MSG_CTRUNC != 0 {
+            // Not every control message fitted: the times cannot be trusted.
+            at = Stamp::default();
+        }
+        let origin = if msg.msg_flags & libc::MSG_CONFIRM != 0 {
+            Origin::Own
+        } else if msg.msg_flags & libc::MSG_DONTROUTE != 0 {
+            Origin::Local
+        } else {
+            Origin::Remote
+        };
+        Ok(Some((Self::convert(&CanFrame::from(frame)), at, origin)))
+    }
+
+    /// The kernel's count of frames dropped on this socket because its receive queue was full
+    /// (SO_RXQ_OVFL; master sockets only), as of the last frame read.
+    pub fn dropped(&self) -> u32 {
+        self.dropped.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Whether the interface reports hardware receive timestamps (ethtool's timestamping info).
@@ -219,15 +314,15 @@ impl Bus {
     /// in between would pass unfiltered.
     fn unfiltered_gone(sock: CanSocket) -> Bus {
         while sock.read_frame().is_ok() {}
-        Bus { sock }
+        Bus { sock, dropped: Default::default() }
     }
 
     /// Opens `iface` with kernel filters on exactly `ids` (11-bit, exact match), non-blocking.
     /// An empty list receives nothing (a socket that only sends).
     pub fn open_filtered(iface: &str, ids: &[u32]) -> io::Result<Bus> {
         let sock = CanSocket::open(iface)?;
-        let filters: Vec<CanFilter> = ids.iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
-        sock.set_filters(&filters)?;
+        let filters: Vec<libc::can_filter> = ids.iter().map(|&id| std_filter(id)).collect();
+        set_filters(&sock, &filters)?;
         sock.set_error_filter_drop_all()?;
         sock.set_nonblocking(true)?;
         Ok(Bus::unfiltered_gone(sock))
@@ -237,13 +332,13 @@ impl Bus {
     pub fn open_all(iface: &str) -> io::Result<Bus> {
         let sock = CanSocket::open(iface)?;
         sock.set_nonblocking(true)?;
-        Ok(Bus { sock })
+        Ok(Bus { sock, dropped: Default::default() })
     }
 
     /// Replaces the kernel filters with exactly `ids`.
     pub fn set_filter_ids(&self, ids: &[u32]) -> io::Result<()> {
-        let filters: Vec<CanFilter> = ids.iter().map(|&id| CanFilter::new(id, 0x7FF)).collect();
-        self.sock.set_filters(&filters)
+        let filters: Vec<libc::can_filter> = ids.iter().map(|&id| std_filter(id)).collect();
+        set_filters(&self.sock, &filters)
     }
 
     /// The socket, for options this module does not wrap (timestamps, loopback).
@@ -301,6 +396,9 @@ impl Bus {
         if f.is_error_frame() {
             return Received::Error { class: f.raw_id() & 0x1FFF_FFFF };
         }
+        if f.is_extended() {
+            return Received::Extended { id: f.raw_id() & 0x1FFF_FFFF };
+        }
         if f.is_remote_frame() {
             return Received::Remote { id: f.raw_id() & 0x7FF };
         }
@@ -325,8 +423,8 @@ impl Bus {
         }
     }
 
-    /// As [`Bus::recv`], with the times and the own-frame flag of [`Bus::try_recv_stamped`].
-    pub fn recv_stamped(&self, timeout: Duration) -> io::Result<Option<(Received, Stamp, bool)>> {
+    /// As [`Bus::recv`], with the times and the origin of [`Bus::try_recv_stamped`].
+    pub fn recv_stamped(&self, timeout: Duration) -> io::Result<Option<(Received, Stamp, Origin)>> {
         let until = std::time::Instant::now() + timeout;
         loop {
             if let Some(f) = self.try_recv_stamped()? {

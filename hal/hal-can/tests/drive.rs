@@ -726,26 +726,69 @@ fn a_sync_from_another_node_is_never_taken_for_the_masters_echo() {
     let n = node();
     let _drive = DriveThread::start(n);
     let other = hal_can::bus::Bus::open_all("vcan0").unwrap();
-    let mut hal = CanHal::open(settings(n, true)).unwrap();
+    let s = settings(n, true);
+    let sync = s.can.sync_id;
+    let mut hal = CanHal::open(s).unwrap();
     // Queued on the master's socket before the walk's first cycle.
-    other.send(cob::SYNC, &[]).unwrap();
+    other.send(sync, &[]).unwrap();
     hal.activate().unwrap();
-    assert_eq!(hal.counters().unowed_syncs, 1, "{:?}", hal.counters());
-    assert!(hal.boot_warnings().iter().any(|w| w.contains("another node produces SYNC")), "{:?}", hal.boot_warnings());
+    // Another socket on this computer: the kernel marks it local, not this socket's echo.
+    assert_eq!((hal.counters().local_syncs, hal.counters().unowed_syncs), (1, 0), "{:?}", hal.counters());
+    assert!(
+        hal.boot_warnings().iter().any(|w| w.contains("SYNC frames from another program on this computer")),
+        "{:?}",
+        hal.boot_warnings()
+    );
     let mut m = Measurement::default();
     for k in 0..60 {
         if k % 10 == 5 {
             // Between two cycles, with time for the drive's answers to come back.
-            other.send(cob::SYNC, &[]).unwrap();
-            std::thread::sleep(Duration::from_millis(50));
+            other.send(sync, &[]).unwrap();
+            std::thread::sleep(Duration::from_millis(100));
         }
         hal.read(k, &mut m).unwrap_or_else(|e| panic!("cycle {k}: {e}"));
         hal.write(k, 0.0).unwrap();
     }
     let c = *hal.counters();
-    assert_eq!(c.unowed_syncs, 7, "{c:?}");
-    assert_eq!((c.late_echoes, c.echoes_written_off, c.no_echo_cycles), (0, 0, 0), "{c:?}");
+    assert_eq!(c.local_syncs, 7, "{c:?}");
+    assert_eq!((c.late_echoes, c.echo_resyncs, c.no_echo_cycles, c.echoes_not_owed), (0, 0, 0, 0), "{c:?}");
     assert_eq!(hal.last_fault(), None, "{c:?}");
+}
+
+/// An adapter that loses one SYNC echo (a failed USB transfer; the kernel took the SYNC): from
+/// then on each cycle's own echo would pass for the earlier SYNC's, and the master would use no
+/// TPDO again. It starts its echo count afresh on a new socket after two such cycles, within
+/// the three cycles `max_missing_tpdo` holds, and goes on with no fault. A controller restart
+/// (CAN_ERR_RESTARTED, which flushes the adapter's queue) starts it afresh too.
+#[cfg(feature = "test-hooks")]
+#[test]
+fn a_lost_sync_echo_does_not_blind_the_master() {
+    need_vcan0();
+    let n = node();
+    let _drive = DriveThread::start(n);
+    let mut hal = CanHal::open(settings(n, true)).unwrap();
+    hal.activate().unwrap();
+    cycles(&mut hal, 10, 0.0);
+    let before = *hal.counters();
+    hal.lose_next_echo();
+    let mut m = Measurement::default();
+    for k in 10..30 {
+        hal.read(k, &mut m).unwrap_or_else(|e| panic!("cycle {k}: {e} {:?}", hal.counters()));
+        hal.write(k, 0.0).unwrap();
+    }
+    let c = *hal.counters();
+    assert_eq!((c.echo_resyncs, c.echoes_written_off), (1, 1), "{c:?}");
+    assert_eq!(c.late_echoes - before.late_echoes, 2, "{c:?}");
+    assert_eq!(c.tpdo_missing_cycles - before.tpdo_missing_cycles, 3, "the lost one and two behind: {c:?}");
+    assert_eq!(hal.last_fault(), None, "{c:?}");
+    // CAN_ERR_RESTARTED from the controller.
+    let other = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    other.send_error_frame(0x100, &[0; 8]).unwrap();
+    cycles(&mut hal, 10, 0.0);
+    let c2 = *hal.counters();
+    assert_eq!(c2.echo_resyncs, 2, "{c2:?}");
+    assert_eq!(c2.tpdo_missing_cycles, c.tpdo_missing_cycles, "nothing was owed: no cycle lost: {c2:?}");
+    assert_eq!(hal.last_fault(), None, "{c2:?}");
 }
 
 // ---- Units and polarity ------------------------------------------------------------------------

@@ -130,12 +130,32 @@ impl Rule {
 
 /// The SYNCs the kernel took whose echo has not come back. Echoes come back in the order the
 /// SYNCs were sent, so while more than one is owed an echo is an earlier SYNC's.
+///
+/// The count can only be too high (a SYNC the kernel refused is not counted; one it took is
+/// echoed once unless the adapter drops it: a failed USB transfer, a flushed queue at a bus-off
+/// restart or `ip link set down`, a full receive queue). Too high, every cycle's own echo would
+/// pass for an earlier SYNC's. So the count is not trusted but started afresh, on a new socket
+/// (whose echoes are its own: the old socket's come back as another socket's), when there is
+/// evidence: the kernel dropped frames on the socket, the controller restarted, echoes are owed
+/// with none back for the drive's silence time, or [`RESYNC_CYCLES`] cycles in a row had only
+/// earlier SYNCs' echoes. Never by just writing echoes off: one that was only delayed would then
+/// pass for a later SYNC's.
 #[derive(Debug, Clone, Copy)]
 pub struct Echoes {
     owed: u32,
     /// When the count last moved (a SYNC sent with none owed, or an echo back).
     moved: Instant,
+    /// Whether an earlier SYNC's echo came in this cycle.
+    earlier: bool,
+    /// Cycles in a row without their own echo in which an earlier SYNC's came.
+    behind: u32,
 }
+
+/// Cycles in a row without their own echo while earlier SYNCs' echoes keep coming, after which
+/// the count is started afresh. With a right count that takes two echoes in a row later than
+/// their cycles; with one echo lost, the cycle that lost it and these use no TPDOs: three, as
+/// many as `can.max_missing_tpdo`'s default holds.
+pub const RESYNC_CYCLES: u32 = 2;
 
 /// What a frame on the SYNC identifier is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -144,13 +164,22 @@ pub enum EchoOf {
     Last,
     /// The echo of an earlier SYNC, come back after a later one was sent.
     Earlier,
-    /// None of ours was owed an echo: another node's SYNC, or the echo of one written off.
-    NotOurs,
+    /// None of ours was owed an echo, yet the kernel marks it as this socket's.
+    NotOwed,
+}
+
+/// Why the echo count is started afresh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resync {
+    /// Echoes are owed and none came back for the whole silence time.
+    Silent,
+    /// [`RESYNC_CYCLES`] cycles had only earlier SYNCs' echoes.
+    Behind,
 }
 
 impl Echoes {
     pub fn new(now: Instant) -> Echoes {
-        Echoes { owed: 0, moved: now }
+        Echoes { owed: 0, moved: now, earlier: false, behind: 0 }
     }
 
     /// The kernel took a SYNC.
@@ -161,26 +190,46 @@ impl Echoes {
         self.owed = self.owed.saturating_add(1);
     }
 
-    /// A frame on the SYNC identifier came back.
+    /// One of this socket's SYNCs came back.
     pub fn echo(&mut self, now: Instant) -> EchoOf {
         let of = match self.owed {
-            0 => return EchoOf::NotOurs,
+            0 => return EchoOf::NotOwed,
             1 => EchoOf::Last,
             _ => EchoOf::Earlier,
         };
         self.owed -= 1;
         self.moved = now;
+        self.earlier |= of == EchoOf::Earlier;
         of
     }
 
-    /// Echoes owed for longer than `after` with none coming back are not coming (the adapter
-    /// dropped the SYNCs from its queue, as a bus-off restart does): until they are written off
-    /// every echo counts as an earlier SYNC's. Returns how many were written off.
-    pub fn write_off(&mut self, now: Instant, after: Duration) -> u32 {
-        if self.owed == 0 || now.saturating_duration_since(self.moved) <= after {
-            return 0;
+    /// A cycle ended, with its own echo (`referenced`) or without.
+    pub fn cycle_end(&mut self, referenced: bool) {
+        if referenced {
+            self.behind = 0;
+        } else if self.earlier {
+            self.behind += 1;
         }
-        std::mem::take(&mut self.owed)
+        self.earlier = false;
+    }
+
+    /// Whether the count must be started afresh, `now`, with `silence` the longest an echo may
+    /// take.
+    pub fn resync_due(&self, now: Instant, silence: Duration) -> Option<Resync> {
+        if self.owed > 0 && now.saturating_duration_since(self.moved) > silence {
+            Some(Resync::Silent)
+        } else if self.behind >= RESYNC_CYCLES {
+            Some(Resync::Behind)
+        } else {
+            None
+        }
+    }
+
+    /// The count started afresh (on a new socket); returns how many were owed.
+    pub fn restart(&mut self, now: Instant) -> u32 {
+        let owed = self.owed;
+        *self = Echoes::new(now);
+        owed
     }
 
     pub fn owed(&self) -> u32 {
@@ -200,34 +249,66 @@ mod tests {
         for _ in 0..3 {
             e.sent(t0);
             assert_eq!(e.echo(t0), EchoOf::Last);
+            e.cycle_end(true);
         }
         // SYNC N's echo misses its cycle; SYNC N+1 is sent before it comes back.
         e.sent(t0);
+        e.cycle_end(false);
         e.sent(t0);
         assert_eq!(e.echo(t0), EchoOf::Earlier, "N's echo is not N+1's reference");
         assert_eq!(e.echo(t0), EchoOf::Last, "N+1's echo is");
+        e.cycle_end(true);
         assert_eq!(e.owed(), 0);
-        // A SYNC frame with nothing owed is another producer's.
-        assert_eq!(e.echo(t0), EchoOf::NotOurs);
+        assert_eq!(e.echo(t0), EchoOf::NotOwed);
         assert_eq!(e.owed(), 0, "and does not move the count");
+        assert_eq!(e.resync_due(t0, Duration::from_millis(300)), None);
     }
 
     #[test]
-    fn lost_echoes_are_written_off_only_when_none_came_back_for_the_whole_time() {
+    fn a_count_left_too_high_by_a_lost_echo_is_started_afresh() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        let mut e = Echoes::new(t0);
+        // The adapter dropped one SYNC's echo: from then on each cycle's own echo settles the
+        // previous count and leaves one owed. Echoes keep coming, so silence never shows it.
+        e.sent(t0);
+        e.cycle_end(false);
+        for k in 1..=RESYNC_CYCLES {
+            let now = t0 + ms(k as u64);
+            assert_eq!(e.resync_due(now, ms(300)), None, "cycle {k}");
+            e.sent(now);
+            assert_eq!(e.echo(now), EchoOf::Earlier);
+            e.cycle_end(false);
+        }
+        assert_eq!(e.resync_due(t0 + ms(4), ms(300)), Some(Resync::Behind));
+        assert_eq!(e.restart(t0 + ms(4)), 1);
+        e.sent(t0 + ms(5));
+        assert_eq!(e.echo(t0 + ms(5)), EchoOf::Last, "in step again");
+    }
+
+    #[test]
+    fn owed_echoes_with_none_back_for_the_silence_time_are_started_afresh() {
         let t0 = Instant::now();
         let ms = Duration::from_millis;
         let mut e = Echoes::new(t0);
         e.sent(t0);
         e.sent(t0 + ms(1));
-        assert_eq!(e.write_off(t0 + ms(300), ms(300)), 0, "not yet");
+        assert_eq!(e.resync_due(t0 + ms(300), ms(300)), None, "not yet");
         // One comes back: the clock restarts from it.
         assert_eq!(e.echo(t0 + ms(200)), EchoOf::Earlier);
-        assert_eq!(e.write_off(t0 + ms(450), ms(300)), 0);
-        e.sent(t0 + ms(450));
-        assert_eq!(e.write_off(t0 + ms(501), ms(300)), 2, "silent for more than 300 ms");
-        assert_eq!(e.owed(), 0);
-        e.sent(t0 + ms(600));
-        assert_eq!(e.echo(t0 + ms(600)), EchoOf::Last, "in step again");
+        assert_eq!(e.resync_due(t0 + ms(450), ms(300)), None);
+        assert_eq!(e.resync_due(t0 + ms(501), ms(300)), Some(Resync::Silent));
+        // A cycle with its own echo between earlier ones resets the run.
+        let mut e = Echoes::new(t0);
+        for k in 0..10 {
+            e.sent(t0);
+            e.sent(t0);
+            assert_eq!(e.echo(t0), EchoOf::Earlier);
+            e.cycle_end(false);
+            assert_eq!(e.echo(t0), EchoOf::Last);
+            e.cycle_end(true);
+            assert_eq!(e.resync_due(t0, ms(300)), None, "{k}");
+        }
     }
 
     const US: u64 = 1_000;

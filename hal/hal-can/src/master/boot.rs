@@ -31,7 +31,7 @@ impl CanHal {
             }
             // Wake at least every heartbeat period, so the heartbeat goes on during long waits.
             let wait = left.min(Duration::from_millis(self.s.can.heartbeat_ms as u64));
-            let Some((f, ts, own)) = self.bus.recv_stamped(wait).map_err(io_err)? else { continue };
+            let Some((f, ts, from)) = self.bus.recv_stamped(wait).map_err(io_err)? else { continue };
             if let Received::Data { id, len, data } = f
                 && id == cob::SDO_TX + self.s.can.node as u32
             {
@@ -47,7 +47,7 @@ impl CanHal {
                     _ => self.counters.unexpected_sdo += 1,
                 }
             } else {
-                self.handle_outside_cycle(f, ts, own);
+                self.handle_outside_cycle(f, ts, from);
             }
         }
     }
@@ -97,8 +97,8 @@ impl CanHal {
                     return Ok(true);
                 }
                 // A SYNC echo still counts (see `attribute::Echoes`); nothing else matters here.
-                Some((f @ Received::Data { id, .. }, ts, own)) if id == self.s.can.sync_id => {
-                    self.handle_outside_cycle(f, ts, own);
+                Some((f @ Received::Data { id, .. }, ts, from)) if id == self.s.can.sync_id => {
+                    self.handle_outside_cycle(f, ts, from);
                 }
                 _ => {}
             }
@@ -124,7 +124,7 @@ impl CanHal {
                             return Ok(true);
                         }
                     }
-                    Some((f, ts, own)) => self.handle_outside_cycle(f, ts, own),
+                    Some((f, ts, from)) => self.handle_outside_cycle(f, ts, from),
                     None => {}
                 }
             }

@@ -7,6 +7,7 @@ use afc_hal::{MAX_STATE, Measurement};
 
 use super::attribute::{Clock, EchoOf, Stamp, Verdict};
 use super::{CanHal, MasterFault, take};
+use crate::bus::Origin;
 use crate::bus::Received;
 use crate::{DriveState, Emcy, NmtState, Tpdo1, Tpdo2, cob, decode_heartbeat};
 
@@ -18,8 +19,8 @@ const INTERNAL_LIMIT: u16 = 1 << 11;
 const FOLLOWING: u16 = 1 << 12;
 
 impl CanHal {
-    /// Handles one received frame (received at `ts`, the kernel's times; `own`: the echo of a
-    /// frame this socket sent, by the kernel's MSG_CONFIRM); TPDOs of this cycle go
+    /// Handles one received frame (received at `ts`, the kernel's times, sent `from`); TPDOs of
+    /// this cycle go
     /// into `t1`/`t2`. In a cycle's wait, a TPDO that comes before the SYNC's echo waits for it
     /// (adapters that batch hand answers over before the echo): it is judged once the echo is
     /// back, and not used when the wait ends without it.
@@ -27,7 +28,7 @@ impl CanHal {
         &mut self,
         f: Received,
         ts: Stamp,
-        own: bool,
+        from: Origin,
         t1: &mut Option<Tpdo1>,
         t2: &mut Option<Tpdo2>,
         in_cycle: bool,
@@ -41,14 +42,25 @@ impl CanHal {
                 if class & 0x40 != 0 {
                     self.note_fault(MasterFault::BusOff);
                 }
+                // Bus-off or CAN_ERR_RESTARTED: the driver flushed its queue, echoes with it.
+                if class & (0x40 | 0x100) != 0 {
+                    self.resync_echoes = true;
+                }
             }
+            Received::Extended { .. } => self.counters.foreign_frames += 1,
             // The echo of our own guard request; the kernel filter passes no other remote frame.
             Received::Remote { id } if id == cob::HEARTBEAT + n => {}
             Received::Remote { .. } => self.counters.foreign_frames += 1,
-            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && !own => {
-                // Another node's SYNC (the kernel marks our own echoes): never a reference.
+            // Another node's SYNC, or another program's on this computer (the kernel marks our
+            // own echoes): never a reference.
+            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && from == Origin::Remote => {
                 self.counters.unowed_syncs += 1;
             }
+            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && from == Origin::Local => {
+                self.counters.local_syncs += 1;
+            }
+            #[cfg(feature = "test-hooks")]
+            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && self.lose_echo => self.lose_echo = false,
             Received::Data { id, len: 0, .. } if id == self.s.can.sync_id => {
                 // Echoes come back in the order the SYNCs were sent: while more than one is owed,
                 // this is an earlier SYNC's, come back after its cycle, and its TPDOs must not
@@ -59,8 +71,8 @@ impl CanHal {
                         self.counters.late_echoes += 1;
                         false
                     }
-                    EchoOf::NotOurs => {
-                        self.counters.unowed_syncs += 1;
+                    EchoOf::NotOwed => {
+                        self.counters.echoes_not_owed += 1;
                         false
                     }
                 };
@@ -153,7 +165,7 @@ impl CanHal {
     fn judge_waiting(&mut self, t1: &mut Option<Tpdo1>, t2: &mut Option<Tpdo2>) {
         self.holding = false;
         for (f, ts) in std::mem::take(&mut self.waiting).into_iter().flatten() {
-            self.handle(f, ts, false, t1, t2, true);
+            self.handle(f, ts, Origin::Remote, t1, t2, true);
         }
     }
 
@@ -209,15 +221,15 @@ impl CanHal {
     }
 
     /// A frame received outside a cycle's wait: a TPDO there is a duplicate or late.
-    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: Stamp, own: bool) {
+    pub(super) fn handle_outside_cycle(&mut self, f: Received, ts: Stamp, from: Origin) {
         let (mut t1, mut t2) = (None, None);
-        self.handle(f, ts, own, &mut t1, &mut t2, false);
+        self.handle(f, ts, from, &mut t1, &mut t2, false);
     }
 
     /// Everything queued before this cycle's SYNC.
     pub(super) fn drain(&mut self) {
-        while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
-            self.handle_outside_cycle(f, ts, own);
+        while let Ok(Some((f, ts, from))) = self.bus.try_recv_stamped() {
+            self.handle_outside_cycle(f, ts, from);
         }
     }
 
@@ -228,7 +240,7 @@ impl CanHal {
         self.sync = Default::default();
         self.waiting = Default::default();
         self.holding = false;
-        self.write_off_echoes();
+        self.check_echoes();
         if !self.silenced {
             self.holding = true;
             self.sync.sent_sw = realtime_ns();
@@ -241,8 +253,8 @@ impl CanHal {
         let start = Instant::now();
         let (mut t1, mut t2) = (None, None);
         while t1.is_none() || t2.is_none() {
-            while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
-                self.handle(f, ts, own, &mut t1, &mut t2, true);
+            while let Ok(Some((f, ts, from))) = self.bus.try_recv_stamped() {
+                self.handle(f, ts, from, &mut t1, &mut t2, true);
             }
             if t1.is_some() && t2.is_some() {
                 break;
@@ -256,6 +268,7 @@ impl CanHal {
         if self.holding {
             self.drop_waiting();
         }
+        self.echoes.cycle_end(self.sync.echo.is_some());
         // The drive's heartbeat (three periods) or guard answers (its life time): silence beyond
         // is a lost drive.
         if self.booted
@@ -292,13 +305,36 @@ impl CanHal {
         }
     }
 
-    /// Echoes owed with none coming back for the drive's silence time (at least 250 ms) are not
-    /// coming: until they are written off every cycle's echo counts as an earlier SYNC's and no
-    /// TPDO is used, so by then the loop has long reacted to the missing TPDOs.
-    fn write_off_echoes(&mut self) {
-        let after = self.drive_silence().max(std::time::Duration::from_millis(250));
-        let n = self.echoes.write_off(Instant::now(), after);
-        self.counters.echoes_written_off += u64::from(n);
+    /// Starts the SYNC echo count afresh on a new socket when there is evidence it is off
+    /// ([`super::attribute::Echoes`]): the kernel dropped frames on the socket, the controller
+    /// restarted, echoes are owed with none back for the drive's silence time (at least 250 ms),
+    /// or cycles in a row had only earlier SYNCs' echoes. Opening the socket allocates nothing;
+    /// frames queued on the old one are lost with it (counted in the report).
+    fn check_echoes(&mut self) {
+        let now = Instant::now();
+        let dropped = self.bus.dropped();
+        if dropped != self.rx_dropped {
+            self.counters.rx_dropped += u64::from(dropped.wrapping_sub(self.rx_dropped));
+            self.rx_dropped = dropped;
+            self.resync_echoes = true;
+        }
+        let silence = self.drive_silence().max(std::time::Duration::from_millis(250));
+        if !self.resync_echoes && self.echoes.resync_due(now, silence).is_none() {
+            return;
+        }
+        let c = &self.s.can;
+        match crate::bus::Bus::open_master_at(self.ifindex, c.node, c.sync_id, self.s.lockstep) {
+            Ok(bus) => {
+                self.bus = bus;
+                self.rx_dropped = 0;
+                self.counters.echo_resyncs += 1;
+                self.counters.echoes_written_off += u64::from(self.echoes.restart(now));
+                self.resync_echoes = false;
+            }
+            // The old socket stays (its count untrusted, so its cycles keep no TPDO); tried again
+            // next cycle.
+            Err(_) => self.counters.echo_resync_failures += 1,
+        }
     }
 
     fn count_status_bits(&mut self) {

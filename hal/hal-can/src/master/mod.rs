@@ -144,16 +144,32 @@ pub struct Counters {
     /// back in order, so as many are skipped as SYNCs are still owed one): never a reference.
     #[serde(default)]
     pub late_echoes: u64,
-    /// Frames on the SYNC identifier while no SYNC of ours was owed an echo: another node's
-    /// SYNC (CiA 301 allows one producer per bus), or the echo of one written off. Never a
-    /// reference.
+    /// SYNC frames from another node on the bus (not marked by the kernel as this socket's):
+    /// CiA 301 allows one producer per bus. Never a reference.
     #[serde(default)]
     pub unowed_syncs: u64,
-    /// SYNCs whose echo was written off: none came back for the drive's silence time (the
-    /// adapter flushed its queue, as after a bus-off restart). The cycles until then used none of
-    /// their TPDOs.
+    /// SYNC frames another socket on this computer sent: another program (a second master,
+    /// `cansend`), or this master's own socket before a resync. Never a reference.
+    #[serde(default)]
+    pub local_syncs: u64,
+    /// This socket's SYNC echoes that came with none owed (should stay 0).
+    #[serde(default)]
+    pub echoes_not_owed: u64,
+    /// Times the SYNC echo count was started afresh on a new socket, on evidence that it was off
+    /// (frames dropped on the socket, a controller restart, echoes owed with none back for the
+    /// drive's silence time, or cycles in a row with only earlier SYNCs' echoes), and the SYNCs
+    /// still owed an echo then. The cycles before used none of their TPDOs.
+    #[serde(default)]
+    pub echo_resyncs: u64,
     #[serde(default)]
     pub echoes_written_off: u64,
+    /// Opening the new socket failed (tried again next cycle).
+    #[serde(default)]
+    pub echo_resync_failures: u64,
+    /// Frames the kernel dropped on the master's socket because its receive queue was full
+    /// (SO_RXQ_OVFL).
+    #[serde(default)]
+    pub rx_dropped: u64,
     /// The drive's latency as the timestamps show it, in `can.drive_min_latency_us`'s terms: the
     /// shortest and longest time from SYNC's end to a kept TPDO1, less TPDO1's own frame time
     /// on the software clock (the hardware clock's bound leaves it out), ns. The hardware
@@ -245,6 +261,15 @@ pub struct CanHal {
     holding: bool,
     /// The SYNCs the kernel took whose echo has not come back.
     echoes: attribute::Echoes,
+    /// The count is to be started afresh (the controller restarted: its queue was flushed).
+    resync_echoes: bool,
+    /// The socket's count of dropped frames, as last seen.
+    rx_dropped: u32,
+    /// The interface's index, to open the socket again without allocating.
+    ifindex: u32,
+    /// Test hook: the next echo of our SYNC is lost, as an adapter that drops it would.
+    #[cfg(feature = "test-hooks")]
+    lose_echo: bool,
     /// The TPDOs that came before the echo (a batching adapter's order), with their times.
     waiting: [Option<(crate::bus::Received, attribute::Stamp)>; 4],
     /// How a TPDO is told from one that answers an earlier SYNC.
@@ -302,7 +327,8 @@ impl CanHal {
         }
         let plan =
             plan::plan(&c, s.period, c.eds.as_deref()).map_err(|u| BootError::Unfit { index: u.index, sub: u.sub })?;
-        let bus = Bus::open_master_with(&s.can.iface, s.can.node, s.can.sync_id, s.lockstep).map_err(errors::io_err)?;
+        let ifindex = crate::bus::ifindex(&s.can.iface).map_err(errors::io_err)?;
+        let bus = Bus::open_master_at(ifindex, s.can.node, s.can.sync_id, s.lockstep).map_err(errors::io_err)?;
         // Without IFF_ECHO, SYNC's echo marks when it was queued, not when it left the wire: a
         // TPDO that answers the previous SYNC within one frame's time of the echo is then taken
         // as this cycle's (the report says which the bus was).
@@ -375,6 +401,11 @@ impl CanHal {
             sync: Default::default(),
             holding: false,
             echoes: attribute::Echoes::new(Instant::now()),
+            resync_echoes: false,
+            rx_dropped: 0,
+            ifindex,
+            #[cfg(feature = "test-hooks")]
+            lose_echo: false,
             waiting: Default::default(),
             rule,
             hw_stamps,
@@ -413,6 +444,13 @@ impl CanHal {
     pub fn settings(&self) -> &MasterSettings {
         &self.s
     }
+    /// Test hook: the next echo of this master's SYNC is lost before the master sees it, as an
+    /// adapter that frees it after a failed transfer does (the kernel took the SYNC).
+    #[cfg(feature = "test-hooks")]
+    pub fn lose_next_echo(&mut self) {
+        self.lose_echo = true;
+    }
+
     /// What the boot found missing or changed on the drive (optional objects it lacks, a drive
     /// found energised): warnings, each a sentence.
     pub fn boot_warnings(&self) -> &[String] {
@@ -522,7 +560,7 @@ impl CanHal {
         let rpdo = cob::RPDO1 + self.s.can.node as u32;
         let start = Instant::now();
         loop {
-            while let Ok(Some((f, ts, own))) = self.bus.try_recv_stamped() {
+            while let Ok(Some((f, ts, from))) = self.bus.try_recv_stamped() {
                 if let Received::Data { id, len, data } = f
                     && id == rpdo
                 {
@@ -531,7 +569,7 @@ impl CanHal {
                     }
                     continue;
                 }
-                self.handle_outside_cycle(f, ts, own);
+                self.handle_outside_cycle(f, ts, from);
             }
             let left = self.s.lockstep_wait.saturating_sub(start.elapsed());
             if left.is_zero() {
@@ -580,8 +618,14 @@ impl Hal for CanHal {
         }
         if self.counters.unowed_syncs > 0 {
             self.warn(format!(
-                "{} SYNC frames came that were not ours while the walk ran: another node produces SYNC on this bus (only one may), and one of its SYNCs can be taken for our echo",
+                "{} SYNC frames from another node came while the walk ran: another node produces SYNC on this bus (CiA 301 allows one producer); the drive answers its SYNCs too",
                 self.counters.unowed_syncs
+            ));
+        }
+        if self.counters.local_syncs > 0 {
+            self.warn(format!(
+                "{} SYNC frames from another program on this computer came while the walk ran (a second master, or cansend): the drive answers its SYNCs too",
+                self.counters.local_syncs
             ));
         }
         if self.counters.no_echo_cycles > 0 {
