@@ -904,6 +904,18 @@ fn pubsub<T: core::fmt::Debug + ZeroCopySend>(
     what: &str,
     s: ServiceSettings,
 ) -> Result<ps_factory::PortFactory<ipc::Service, T, ()>, IpcError> {
+    pubsub_with_history(node, deployment, what, s, 0)
+}
+
+/// As [`pubsub`], keeping the last `history` samples for a subscriber that joins later (given it
+/// when the publisher next sends or updates its connections).
+fn pubsub_with_history<T: core::fmt::Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    deployment: &str,
+    what: &str,
+    s: ServiceSettings,
+    history: usize,
+) -> Result<ps_factory::PortFactory<ipc::Service, T, ()>, IpcError> {
     let name = service_name(deployment, what);
     let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
     node.service_builder(&sname)
@@ -911,7 +923,7 @@ fn pubsub<T: core::fmt::Debug + ZeroCopySend>(
         // Never block a publisher: a slow or dead subscriber loses its oldest samples instead.
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(s.max_buffer)
-        .history_size(0)
+        .history_size(history)
         .max_publishers(4)
         .max_subscribers(8)
         .max_nodes(16)
@@ -957,11 +969,20 @@ pub const LIVE_BUFFER: usize = 4096;
 /// A subscriber of a HAL topic costs the HAL one more delivery per publish and, joining during a
 /// run, a connection made inside the HAL's next send (which allocates); one of these costs the
 /// logger instead, which is outside the real-time path. Safe overflow, no history, like the others.
+///
+/// The controllers' start records and the parameter changes (`live/controller_start`,
+/// `live/param_change`: what replay reads besides the commands) are relayed too, and kept
+/// ([`LIVE_HISTORY`] of each) for a viewer that joins after them.
 pub struct LiveServices {
     pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
     pub command: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
     pub status: ps_factory::PortFactory<ipc::Service, HalStatus, ()>,
+    pub controller_start: ps_factory::PortFactory<ipc::Service, ControllerStart, ()>,
+    pub param_change: ps_factory::PortFactory<ipc::Service, ParamChange, ()>,
 }
+
+/// The start records and parameter changes the live services keep for a viewer that joins late.
+pub const LIVE_HISTORY: usize = 64;
 
 impl core::fmt::Debug for LiveServices {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
@@ -976,6 +997,8 @@ pub fn open_live_services(node: &Node<ipc::Service>, deployment: &str) -> Result
         state: pubsub(node, deployment, "live/state", s)?,
         command: pubsub(node, deployment, "live/command", s)?,
         status: pubsub(node, deployment, "live/hal_status", s)?,
+        controller_start: pubsub_with_history(node, deployment, "live/controller_start", s, LIVE_HISTORY)?,
+        param_change: pubsub_with_history(node, deployment, "live/param_change", s, LIVE_HISTORY)?,
     })
 }
 

@@ -704,6 +704,12 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
     let run = spawn_run(&cfg, &out, &["--duration", "5"]);
     wait_for_pid("hal", &cfg);
     std::thread::sleep(Duration::from_millis(1000));
+    // A live change before the monitor joins, and one while the client watches.
+    let set = |value: &str| {
+        let o = afc().args(["set", &deployment, &format!("gamma1={value}")]).output().unwrap();
+        assert!(o.status.success(), "afc set: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    set("30");
     // The monitor joins the run under way (it reads the logger's live copies, so the HAL has no
     // connection to make); any free port.
     let mut monitor = afc()
@@ -723,8 +729,13 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
         .arg(root().join("tools/foxglove-client"))
         .args([&url, "2"])
         .env("NODE_PATH", &modules)
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap_or_else(|e| panic!("node (Debian's nodejs) runs tools/foxglove-client: {e}"));
+    std::thread::sleep(Duration::from_millis(700));
+    set("25");
+    let client = client.wait_with_output().unwrap();
     assert!(client.status.success(), "{}", String::from_utf8_lossy(&client.stderr));
     let summary = finish(run);
     signal(monitor.id() as i32, libc::SIGTERM);
@@ -779,6 +790,28 @@ fn a_foxglove_client_we_did_not_write_sees_the_run_live_as_the_log_has_it() {
         }
     }
     assert!(messages.iter().any(|m| m["topic"] == "/monitor"), "no counters");
+    // The controller's start record and the first change, though both came before the monitor
+    // joined (the relay keeps them), and the change made while the client watched: the log's,
+    // byte for byte.
+    assert_eq!(
+        schema("/controller_start"),
+        ("afc.ControllerStart".into(), afc_ipc::proto::file_descriptor_set::<afc_ipc::ControllerStart>())
+    );
+    assert_eq!(
+        schema("/param_change"),
+        ("afc.ParamChange".into(), afc_ipc::proto::file_descriptor_set::<afc_ipc::ParamChange>())
+    );
+    let records = afc_mcap::read(&log).0;
+    for (topic, n) in [("/controller_start", 1), ("/param_change", 2)] {
+        let logged: Vec<&Vec<u8>> = records.iter().filter(|m| m.topic() == topic).map(|m| &m.data).collect();
+        let live: Vec<Vec<u8>> = messages
+            .iter()
+            .filter(|m| m["topic"] == topic)
+            .map(|m| base64_decode(m["data"].as_str().unwrap()))
+            .collect();
+        assert_eq!(logged.len(), n, "{topic} in the log");
+        assert_eq!(live.iter().collect::<Vec<_>>(), logged, "{topic}");
+    }
     let stopped = last.iter().find(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{last:?}"));
     assert!(stopped.contains("\"lost\":{\"command\":0,\"hal_status\":0,\"state\":0}"), "{stopped}");
     // Joined during the run, and the HAL allocated nothing; the last node out cleaned up.

@@ -269,6 +269,13 @@ struct Topic<T: afc_ipc::Payload> {
 }
 
 impl<T: afc_ipc::Payload> Topic<T> {
+    /// Connects the relay to the live service's new subscribers (which then get its history).
+    fn connect_viewers(&self) {
+        if let Some(r) = &self.relay {
+            let _ = afc_ipc::iceoryx2::port::update_connections::UpdateConnections::update_connections(r);
+        }
+    }
+
     /// Writes up to `batch` queued samples; whether there was any.
     fn drain(
         &mut self,
@@ -333,10 +340,13 @@ fn run_metadata(path: &std::path::Path, text: &str, cfg: &Config) -> std::collec
 
 /// The controllers' start records and the parameter changes: what replay needs besides the
 /// commands (few messages; no CSV).
-fn replay_topics(services: &afc_ipc::Services) -> Result<(Topic<ControllerStart>, Topic<ParamChange>)> {
+fn replay_topics(
+    services: &afc_ipc::Services,
+    live: &afc_ipc::LiveServices,
+) -> Result<(Topic<ControllerStart>, Topic<ParamChange>)> {
     let starts = Topic::<ControllerStart> {
         sub: services.controller_start.subscriber_builder().buffer_size(16).create().context("start subscriber")?,
-        relay: None,
+        relay: Some(live.controller_start.publisher_builder().create().context("live start publisher")?),
         from_zero: services.controller_start.dynamic_config().number_of_publishers() == 0,
         channel: 3,
         count: TopicCount::default(),
@@ -348,7 +358,7 @@ fn replay_topics(services: &afc_ipc::Services) -> Result<(Topic<ControllerStart>
     };
     let changes = Topic::<ParamChange> {
         sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
-        relay: None,
+        relay: Some(live.param_change.publisher_builder().create().context("live change publisher")?),
         from_zero: services.param_change.dynamic_config().number_of_publishers() == 0,
         channel: 4,
         count: TopicCount::default(),
@@ -432,7 +442,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         keeps_time: false,
         from_zero: services.status.dynamic_config().number_of_publishers() == 0,
     };
-    let (mut starts, mut changes) = replay_topics(&services)?;
+    let (mut starts, mut changes) = replay_topics(&services, &live)?;
     let meta = run_metadata(&args.role.config, &text, &cfg);
     let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt, meta)?) } else { None };
     let (sched_policy, sched_priority) = above_best_effort(rt.logger_priority);
@@ -452,9 +462,13 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         // a round trip apart): looked at when the cycle topics are drained, and every 64th round
         // of a logger that never is, rather than in every round of a busy one.
         rounds = rounds.wrapping_add(1);
+        // A viewer that joined since gets the kept ones (the relays otherwise hand them over
+        // only when they next send).
         if !any || rounds.is_multiple_of(64) {
             any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
             any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+            starts.connect_viewers();
+            changes.connect_viewers();
         }
         if signals::stop_requested() {
             // Drain what is still queued, then stop.

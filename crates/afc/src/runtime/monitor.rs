@@ -10,6 +10,9 @@
 //! `/command`, `/hal_status`, protobuf with their `FileDescriptorSet`s) and stamps each message
 //! with the log's time, and adds `/monitor` (JSON), four times a second: the HAL's misses, the
 //! worst wake-up and state-to-command latency since the last one, and the monitor's own losses.
+//! The log's `/controller_start` and `/param_change` records are served too: the relay keeps the
+//! last ones, so a monitor that joins later still gets the controller's start and the live
+//! changes made before it.
 //!
 //! The server is a small one on the synchronous `tungstenite`: one thread per client, each fed
 //! through a bounded queue that drops (and counts) what a slow client cannot take. The protocol
@@ -27,7 +30,7 @@ use std::time::{Duration, Instant};
 use afc_config::Config;
 use afc_ipc::fields::Described;
 use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
-use afc_ipc::{CommandSample, HalStatus, StateSample};
+use afc_ipc::{CommandSample, ControllerStart, HalStatus, ParamChange, StateSample};
 use afc_report::TopicCount;
 use afc_rt::signals;
 use anyhow::{Context, Result, bail};
@@ -40,8 +43,9 @@ use super::logger::{BATCH, CycleTimes, count};
 
 /// The subprotocol of the Foxglove WebSocket protocol this server speaks.
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
-/// The channels, by id: the MCAP log's three, then the counters.
-const TOPICS: [&str; 4] = ["/state", "/command", "/hal_status", "/monitor"];
+/// The channels, by id: the MCAP log's three cycle topics, the counters, then the log's start
+/// records and parameter changes.
+const TOPICS: [&str; 6] = ["/state", "/command", "/hal_status", "/monitor", "/controller_start", "/param_change"];
 const COUNTERS: u32 = 3;
 /// Messages a client may fall behind before it loses the newest ones.
 const CLIENT_QUEUE: usize = 8192;
@@ -68,6 +72,9 @@ type Frame = (u32, u64, Arc<Vec<u8>>);
 #[derive(Debug, Default)]
 struct Shared {
     clients: Mutex<Vec<SyncSender<Frame>>>,
+    /// The last start records and changes, for a client that connects later (locked after
+    /// `clients`, never before).
+    latched: Mutex<std::collections::VecDeque<Frame>>,
     /// Messages dropped because a client's queue was full.
     client_dropped: AtomicU64,
     connections: AtomicU64,
@@ -101,6 +108,8 @@ pub fn advertise() -> String {
         proto(2, HalStatus::SCHEMA, afc_ipc::proto::file_descriptor_set::<HalStatus>()),
         {"id": COUNTERS, "topic": TOPICS[3], "encoding": "json", "schemaName": "afc.Monitor",
          "schema": counters.to_string(), "schemaEncoding": "jsonschema"},
+        proto(4, ControllerStart::SCHEMA, afc_ipc::proto::file_descriptor_set::<ControllerStart>()),
+        proto(5, ParamChange::SCHEMA, afc_ipc::proto::file_descriptor_set::<ParamChange>()),
     ]})
     .to_string()
 }
@@ -115,14 +124,22 @@ pub fn message_frame(subscription: u32, t_ns: u64, data: &[u8]) -> Vec<u8> {
     b
 }
 
+/// Whether a channel's messages are kept for clients that subscribe later (the start records and
+/// the changes: few, and a view of the run needs them whenever it joins).
+fn latched(channel: u32) -> bool {
+    channel >= 4
+}
+
 /// A client's requests: subscription id -> channel id, and the reverse.
 #[derive(Debug, Default)]
 struct Subscriptions(HashMap<u32, u32>);
 
 impl Subscriptions {
-    /// Applies a `subscribe` or `unsubscribe` text message; others are ignored.
-    fn apply(&mut self, text: &str) {
-        let Ok(v) = serde_json::from_str::<serde_json::Value>(text) else { return };
+    /// Applies a `subscribe` or `unsubscribe` text message; others are ignored. Returns the
+    /// subscriptions it added, (id, channel).
+    fn apply(&mut self, text: &str) -> Vec<(u32, u32)> {
+        let mut added = Vec::new();
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(text) else { return added };
         match v["op"].as_str() {
             Some("subscribe") => {
                 for s in v["subscriptions"].as_array().into_iter().flatten() {
@@ -130,6 +147,7 @@ impl Subscriptions {
                         && (ch as usize) < TOPICS.len()
                     {
                         self.0.insert(id as u32, ch as u32);
+                        added.push((id as u32, ch as u32));
                     }
                 }
             }
@@ -140,6 +158,7 @@ impl Subscriptions {
             }
             _ => {}
         }
+        added
     }
 }
 
@@ -171,9 +190,18 @@ fn serve_client(stream: TcpStream, frames: Receiver<Frame>, name: String) -> Res
     ws.send(Message::text(info.to_string()))?;
     ws.send(Message::text(advertise()))?;
     let mut subs = Subscriptions::default();
+    // The latched channels' messages this client was handed, for a subscription made later.
+    let mut kept: Vec<Frame> = Vec::new();
     while !signals::stop_requested() {
         match ws.read() {
-            Ok(Message::Text(t)) => subs.apply(t.as_str()),
+            Ok(Message::Text(t)) => {
+                for (sub, ch) in subs.apply(t.as_str()) {
+                    for (_, t, data) in kept.iter().filter(|f| f.0 == ch) {
+                        ws.write(Message::binary(message_frame(sub, *t, data)))?;
+                    }
+                }
+                ws.flush()?;
+            }
             Ok(Message::Close(_)) => return Ok(()),
             Ok(_) => {}
             Err(tungstenite::Error::Io(e)) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {}
@@ -185,6 +213,9 @@ fn serve_client(stream: TcpStream, frames: Receiver<Frame>, name: String) -> Res
             for (&sub, _) in subs.0.iter().filter(|(_, c)| **c == ch) {
                 ws.write(Message::binary(message_frame(sub, t, &data)))?;
                 wrote = true;
+            }
+            if latched(ch) && kept.len() < 2 * afc_ipc::LIVE_HISTORY {
+                kept.push((ch, t, data));
             }
         }
         if wrote {
@@ -204,7 +235,15 @@ fn accept(listener: TcpListener, shared: Arc<Shared>, name: String) {
             Ok((stream, peer)) => {
                 let _ = stream.set_nonblocking(false);
                 let (tx, rx) = sync_channel(CLIENT_QUEUE);
-                shared.clients.lock().unwrap_or_else(|p| p.into_inner()).push(tx);
+                {
+                    // The kept messages first, then whatever comes: under the clients' lock, so
+                    // none is lost or doubled between.
+                    let mut clients = shared.clients.lock().unwrap_or_else(|p| p.into_inner());
+                    for f in shared.latched.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+                        let _ = tx.try_send(f.clone());
+                    }
+                    clients.push(tx);
+                }
                 shared.connections.fetch_add(1, Ordering::Relaxed);
                 let name = name.clone();
                 std::thread::spawn(move || {
@@ -223,6 +262,13 @@ fn accept(listener: TcpListener, shared: Arc<Shared>, name: String) {
 /// one is forgotten.
 fn broadcast(shared: &Shared, frame: Frame) {
     let mut clients = shared.clients.lock().unwrap_or_else(|p| p.into_inner());
+    if latched(frame.0) {
+        let mut kept = shared.latched.lock().unwrap_or_else(|p| p.into_inner());
+        if kept.len() == 2 * afc_ipc::LIVE_HISTORY {
+            kept.pop_front();
+        }
+        kept.push_back(frame.clone());
+    }
     clients.retain(|c| match c.try_send(frame.clone()) {
         Ok(()) => true,
         Err(TrySendError::Full(_)) => {
@@ -292,6 +338,15 @@ pub fn run(args: MonitorArgs) -> Result<()> {
         services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
         services.status.dynamic_config().number_of_publishers() == 0,
     );
+    // The kept start records and changes come first (the relay's history).
+    let history = afc_ipc::LIVE_HISTORY;
+    let starts = (
+        services.controller_start.subscriber_builder().buffer_size(history).create().context("start subscriber")?,
+        false,
+    );
+    let changes =
+        (services.param_change.subscriber_builder().buffer_size(history).create().context("change subscriber")?, false);
+    let mut rare = [TopicCount::default(), TopicCount::default()];
     let listener = TcpListener::bind(args.bind).with_context(|| format!("binding {}", args.bind))?;
     let bound = listener.local_addr()?;
     let shared = Arc::new(Shared::default());
@@ -326,6 +381,9 @@ pub fn run(args: MonitorArgs) -> Result<()> {
             },
         );
         any |= drain(&command, 1, cc, |c| offset + c.t_mono_ns, |c| c.index, &shared, |_| {});
+        let [rs, rc] = &mut rare;
+        any |= drain(&starts, 4, rs, |s| offset + s.t_mono_ns, |_| 0, &shared, |_| {});
+        any |= drain(&changes, 5, rc, |c| offset + c.t_mono_ns, |c| c.index, &shared, |_| {});
         let now_wall = offset + afc_rt::clock::now_ns();
         any |= drain(
             &status,
@@ -353,7 +411,7 @@ pub fn run(args: MonitorArgs) -> Result<()> {
     let _ = acceptor.join();
     let doc = counters(&window, &counts, shared.client_dropped.load(Ordering::Relaxed));
     println!("afc monitor: stopped after {} connections: {doc}", shared.connections.load(Ordering::Relaxed));
-    drop((state, command, status, services, node));
+    drop((state, command, status, starts, changes, services, node));
     let _ = afc_ipc::remove_deployment_domain(&rt.deployment);
     Ok(())
 }
@@ -396,7 +454,8 @@ mod tests {
         assert_eq!(u64::from_le_bytes(f[5..13].try_into().unwrap()), 0x0102_0304_0506_0708);
         assert_eq!(&f[13..], b"xy");
         let mut s = Subscriptions::default();
-        s.apply(r#"{"op":"subscribe","subscriptions":[{"id":0,"channelId":1},{"id":1,"channelId":9}]}"#);
+        let added = s.apply(r#"{"op":"subscribe","subscriptions":[{"id":0,"channelId":1},{"id":1,"channelId":9}]}"#);
+        assert_eq!(added, [(0, 1)], "channel 9 does not exist");
         assert_eq!(s.0.get(&0), Some(&1));
         assert!(!s.0.contains_key(&1), "a channel that does not exist");
         s.apply(r#"{"op":"unsubscribe","subscriptionIds":[0]}"#);
