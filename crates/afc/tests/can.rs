@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use afc_report::{Cause, RunSummary};
 use afc_sim::Summary;
+#[cfg(feature = "test-hooks")]
 use hal_can::master::MasterFault;
 use serde_json::Value;
 
@@ -425,6 +426,9 @@ fn garbled_duplicate_and_foreign_frames_are_rejected_and_change_nothing() {
     }
 }
 
+/// The error frames are sent from another socket: the master takes those only with the test
+/// hooks (a real controller's come from its driver, with no socket).
+#[cfg(feature = "test-hooks")]
 #[test]
 fn error_frames_are_decoded_counted_and_bus_off_stops_the_drive() {
     let _g = serial();

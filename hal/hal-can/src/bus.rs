@@ -5,7 +5,7 @@
 use std::io;
 use std::time::Duration;
 
-use std::os::fd::AsRawFd;
+use std::os::fd::{AsRawFd, FromRawFd};
 
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, SocketOptions, StandardId};
 
@@ -174,7 +174,15 @@ impl Bus {
     /// its socket again from its cycle (to start its SYNC echoes afresh).
     pub fn open_master_at(ifindex: u32, node: u8, sync_id: u32, echo_rpdo: bool) -> io::Result<Bus> {
         let node = check_node(node).map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "node id"))?;
-        let sock = CanSocket::open_iface(ifindex)?;
+        // Every option before bind: the socket then never holds a frame its filters would not
+        // pass, and there is nothing to drop blindly afterwards.
+        // SAFETY: socket(2) with constant arguments.
+        let fd = unsafe { libc::socket(libc::PF_CAN, libc::SOCK_RAW | libc::SOCK_CLOEXEC, libc::CAN_RAW) };
+        if fd < 0 {
+            return Err(io::Error::last_os_error());
+        }
+        // SAFETY: `fd` is a socket just opened, owned by nothing else.
+        let sock = CanSocket::from(unsafe { std::os::fd::OwnedFd::from_raw_fd(fd) });
         let ids = master_filter_ids(node);
         let mut filters = [std_filter(sync_id); 7];
         for (f, &id) in filters.iter_mut().zip(&ids) {
@@ -211,7 +219,22 @@ impl Bus {
                 | SOF_TIMESTAMPING_RAW_HARDWARE
                 | SOF_TIMESTAMPING_OPT_CMSG,
         )?;
-        Ok(Bus::unfiltered_gone(sock))
+        // SAFETY: sockaddr_can is plain data, valid all zero.
+        let mut addr: libc::sockaddr_can = unsafe { std::mem::zeroed() };
+        addr.can_family = libc::AF_CAN as libc::sa_family_t;
+        addr.can_ifindex = ifindex as libc::c_int;
+        // SAFETY: `addr` is a valid sockaddr_can, given with its size.
+        let r = unsafe {
+            libc::bind(
+                sock.as_raw_fd(),
+                (&raw const addr).cast(),
+                std::mem::size_of::<libc::sockaddr_can>() as libc::socklen_t,
+            )
+        };
+        if r < 0 {
+            return Err(io::Error::last_os_error());
+        }
+        Ok(Bus { sock, dropped: Default::default() })
     }
 
     /// Reads a frame if one is queued, with the kernel's receive timestamps: software
@@ -285,8 +308,10 @@ impl Bus {
             c = unsafe { libc::CMSG_NXTHDR(&raw const msg, c) };
         }
         if msg.msg_flags & libc::MSG_CTRUNC != 0 {
-            // Not every control message fitted: the times cannot be trusted.
+            // Not every control message fitted: the times cannot be trusted, nor the drop count
+            // (which comes last): taken as a drop.
             at = Stamp::default();
+            self.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         }
         let origin = if msg.msg_flags & libc::MSG_CONFIRM != 0 {
             Origin::Own

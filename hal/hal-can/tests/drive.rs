@@ -757,9 +757,10 @@ fn a_sync_from_another_node_is_never_taken_for_the_masters_echo() {
 
 /// An adapter that loses one SYNC echo (a failed USB transfer; the kernel took the SYNC): from
 /// then on each cycle's own echo would pass for the earlier SYNC's, and the master would use no
-/// TPDO again. It starts its echo count afresh on a new socket after two such cycles, within
-/// the three cycles `max_missing_tpdo` holds, and goes on with no fault. A controller restart
-/// (CAN_ERR_RESTARTED, which flushes the adapter's queue) starts it afresh too.
+/// TPDO again. It starts its echo count afresh on a new socket after one such cycle, within the
+/// three cycles `max_missing_tpdo` holds, and goes on with no fault. A controller restart
+/// (CAN_ERR_RESTARTED, which flushes the adapter's queue; injected from another socket, which
+/// only the test hooks let count) starts it afresh too.
 #[cfg(feature = "test-hooks")]
 #[test]
 fn a_lost_sync_echo_does_not_blind_the_master() {
@@ -778,8 +779,8 @@ fn a_lost_sync_echo_does_not_blind_the_master() {
     }
     let c = *hal.counters();
     assert_eq!((c.echo_resyncs, c.echoes_written_off), (1, 1), "{c:?}");
-    assert_eq!(c.late_echoes - before.late_echoes, 2, "{c:?}");
-    assert_eq!(c.tpdo_missing_cycles - before.tpdo_missing_cycles, 3, "the lost one and two behind: {c:?}");
+    assert_eq!(c.late_echoes - before.late_echoes, 1, "{c:?}");
+    assert_eq!(c.tpdo_missing_cycles - before.tpdo_missing_cycles, 2, "the lost one and one behind: {c:?}");
     assert_eq!(hal.last_fault(), None, "{c:?}");
     // CAN_ERR_RESTARTED from the controller.
     let other = hal_can::bus::Bus::open_all("vcan0").unwrap();

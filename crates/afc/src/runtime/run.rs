@@ -606,7 +606,7 @@ fn print_human(s: &RunSummary) {
     if let Some(can) = &s.can {
         let c = &can.counters;
         println!(
-            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), unsure {}, cycles without SYNC echo {}, SYNC echoes late {} (count restarted {} times), other SYNCs {} (bus) {} (this computer), frames dropped on the socket {}, drive latency seen {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
+            "  CAN node {} on {}: drive {}, first fault {}, SYNCs {}, TPDO cycles missing {}, late TPDOs {} (dropped{}), unsure {}, cycles without SYNC echo {}, SYNC echoes late {} (count restarted {} times, held back {}, failed {}), other SYNCs {} (bus) {} (this computer), frames dropped on the socket {}, drive latency seen {}, rejected frames {} (length) {} (duplicate), EMCY {}, error frames {}, ENOBUFS {}",
             can.node_id,
             can.iface,
             can.drive_state,
@@ -623,6 +623,8 @@ fn print_human(s: &RunSummary) {
             c.no_echo_cycles,
             c.late_echoes,
             c.echo_resyncs,
+            c.echo_resyncs_held_back,
+            c.echo_resync_failures,
             c.unowed_syncs,
             c.local_syncs,
             c.rx_dropped,

@@ -153,9 +153,9 @@ pub struct Echoes {
 
 /// Cycles in a row without their own echo while earlier SYNCs' echoes keep coming, after which
 /// the count is started afresh. With a right count that takes two echoes in a row later than
-/// their cycles; with one echo lost, the cycle that lost it and these use no TPDOs: three, as
-/// many as `can.max_missing_tpdo`'s default holds.
-pub const RESYNC_CYCLES: u32 = 2;
+/// their cycles, and starting afresh then is harmless; with one echo lost, the cycle that lost it
+/// and this one use no TPDOs: two, one fewer than `can.max_missing_tpdo`'s default holds.
+pub const RESYNC_CYCLES: u32 = 1;
 
 /// What a frame on the SYNC identifier is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -296,18 +296,25 @@ mod tests {
         assert_eq!(e.resync_due(t0 + ms(300), ms(300)), None, "not yet");
         // One comes back: the clock restarts from it.
         assert_eq!(e.echo(t0 + ms(200)), EchoOf::Earlier);
+        e.cycle_end(true);
         assert_eq!(e.resync_due(t0 + ms(450), ms(300)), None);
         assert_eq!(e.resync_due(t0 + ms(501), ms(300)), Some(Resync::Silent));
-        // A cycle with its own echo between earlier ones resets the run.
+    }
+
+    #[test]
+    fn an_echo_late_once_is_no_evidence() {
+        // SYNC N's echo misses its cycle; in cycle N+1 it comes, then N+1's own: the count is
+        // right, nothing is started afresh, and the run of cycles behind is reset.
+        let t0 = Instant::now();
         let mut e = Echoes::new(t0);
         for k in 0..10 {
             e.sent(t0);
+            e.cycle_end(false);
             e.sent(t0);
             assert_eq!(e.echo(t0), EchoOf::Earlier);
-            e.cycle_end(false);
             assert_eq!(e.echo(t0), EchoOf::Last);
             e.cycle_end(true);
-            assert_eq!(e.resync_due(t0, ms(300)), None, "{k}");
+            assert_eq!(e.resync_due(t0, Duration::from_millis(300)), None, "{k}");
         }
     }
 

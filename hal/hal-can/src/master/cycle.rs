@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use afc_hal::{MAX_STATE, Measurement};
 
-use super::attribute::{Clock, EchoOf, Stamp, Verdict};
+use super::attribute::{Clock, EchoOf, Resync, Stamp, Verdict};
 use super::{CanHal, MasterFault, take};
 use crate::bus::Origin;
 use crate::bus::Received;
@@ -35,6 +35,12 @@ impl CanHal {
     ) {
         let n = self.s.can.node as u32;
         match f {
+            // Only the controller's own error frames (no sending socket): another program's
+            // (`cansend can0 20000040#...`) would fake a bus-off. The test hooks take them, as
+            // the only way to inject one on vcan.
+            Received::Error { .. } if from != Origin::Remote && !cfg!(feature = "test-hooks") => {
+                self.counters.foreign_frames += 1;
+            }
             Received::Error { class } => {
                 self.counters.error_frames += 1;
                 self.counters.last_error_class = class;
@@ -51,38 +57,9 @@ impl CanHal {
             // The echo of our own guard request; the kernel filter passes no other remote frame.
             Received::Remote { id } if id == cob::HEARTBEAT + n => {}
             Received::Remote { .. } => self.counters.foreign_frames += 1,
-            // Another node's SYNC, or another program's on this computer (the kernel marks our
-            // own echoes): never a reference.
-            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && from == Origin::Remote => {
-                self.counters.unowed_syncs += 1;
-            }
-            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && from == Origin::Local => {
-                self.counters.local_syncs += 1;
-            }
-            #[cfg(feature = "test-hooks")]
-            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id && self.lose_echo => self.lose_echo = false,
-            Received::Data { id, len: 0, .. } if id == self.s.can.sync_id => {
-                // Echoes come back in the order the SYNCs were sent: while more than one is owed,
-                // this is an earlier SYNC's, come back after its cycle, and its TPDOs must not
-                // pass as this cycle's.
-                let ours = match self.echoes.echo(Instant::now()) {
-                    EchoOf::Last => true,
-                    EchoOf::Earlier => {
-                        self.counters.late_echoes += 1;
-                        false
-                    }
-                    EchoOf::NotOwed => {
-                        self.counters.echoes_not_owed += 1;
-                        false
-                    }
-                };
-                // The last owed echo is this cycle's SYNC's only while the cycle waits for it
-                // (and one stamped before this SYNC was sent cannot be).
-                let stale = ts.sw != 0 && ts.sw < self.sync.sent_sw;
-                if ours && in_cycle && self.sync.echo.is_none() && !stale {
-                    self.sync.echo = Some(ts);
-                    self.judge_waiting(t1, t2);
-                }
+            // SYNC, with a counter (CiA 301, 0x1019) or without.
+            Received::Data { id, len: 0..=1, .. } if id == self.s.can.sync_id => {
+                self.sync_frame(ts, from, t1, t2, in_cycle);
             }
             Received::Data { id, len, data } => {
                 let d = &data[..len];
@@ -155,6 +132,46 @@ impl CanHal {
                     // The echo of our own RPDO (lockstep), already waited for.
                 } else {
                     self.counters.foreign_frames += 1;
+                }
+            }
+        }
+    }
+
+    /// A frame on the SYNC identifier: our own SYNC's echo (the kernel marks it as this
+    /// socket's), or another producer's SYNC, never a reference.
+    fn sync_frame(&mut self, ts: Stamp, from: Origin, t1: &mut Option<Tpdo1>, t2: &mut Option<Tpdo2>, in_cycle: bool) {
+        match from {
+            Origin::Remote => self.counters.unowed_syncs += 1,
+            // Up to as many as were owed when the socket was opened again are the old socket's
+            // echoes, come back late.
+            Origin::Local if self.stale_echoes > 0 && Instant::now() < self.stale_until => {
+                self.stale_echoes -= 1;
+                self.counters.late_echoes += 1;
+            }
+            Origin::Local => self.counters.local_syncs += 1,
+            #[cfg(feature = "test-hooks")]
+            Origin::Own if self.lose_echo => self.lose_echo = false,
+            Origin::Own => {
+                // Echoes come back in the order the SYNCs were sent: while more than one is owed,
+                // this is an earlier SYNC's, come back after its cycle, and its TPDOs must not
+                // pass as this cycle's.
+                let ours = match self.echoes.echo(Instant::now()) {
+                    EchoOf::Last => true,
+                    EchoOf::Earlier => {
+                        self.counters.late_echoes += 1;
+                        false
+                    }
+                    EchoOf::NotOwed => {
+                        self.counters.echoes_not_owed += 1;
+                        false
+                    }
+                };
+                // The last owed echo is this cycle's SYNC's only while the cycle waits for it
+                // (and one stamped before this SYNC was sent cannot be).
+                let stale = ts.sw != 0 && ts.sw < self.sync.sent_sw;
+                if ours && in_cycle && self.sync.echo.is_none() && !stale {
+                    self.sync.echo = Some(ts);
+                    self.judge_waiting(t1, t2);
                 }
             }
         }
@@ -240,7 +257,6 @@ impl CanHal {
         self.sync = Default::default();
         self.waiting = Default::default();
         self.holding = false;
-        self.check_echoes();
         if !self.silenced {
             self.holding = true;
             self.sync.sent_sw = realtime_ns();
@@ -269,6 +285,7 @@ impl CanHal {
             self.drop_waiting();
         }
         self.echoes.cycle_end(self.sync.echo.is_some());
+        self.check_echoes();
         // The drive's heartbeat (three periods) or guard answers (its life time): silence beyond
         // is a lost drive.
         if self.booted
@@ -305,11 +322,14 @@ impl CanHal {
         }
     }
 
-    /// Starts the SYNC echo count afresh on a new socket when there is evidence it is off
-    /// ([`super::attribute::Echoes`]): the kernel dropped frames on the socket, the controller
-    /// restarted, echoes are owed with none back for the drive's silence time (at least 250 ms),
-    /// or cycles in a row had only earlier SYNCs' echoes. Opening the socket allocates nothing;
-    /// frames queued on the old one are lost with it (counted in the report).
+    /// At a cycle's end, starts the SYNC echo count afresh on a new socket when there is
+    /// evidence it is off ([`super::attribute::Echoes`]): the kernel dropped frames on the socket,
+    /// the controller restarted, echoes are owed with none back for the drive's silence time (at
+    /// least 250 ms), or a cycle had only earlier SYNCs' echoes. That last is also what echoes
+    /// steadily more than a cycle late look like: started afresh for it at most once per silence
+    /// time (the rest counted in `echo_resyncs_held_back`). Opening the socket allocates nothing
+    /// but takes the kernel's RTNL lock (the filters), so it is done at a cycle's end; frames the
+    /// old socket still holds are handled, those that reached both sockets once.
     fn check_echoes(&mut self) {
         let now = Instant::now();
         let dropped = self.bus.dropped();
@@ -319,22 +339,45 @@ impl CanHal {
             self.resync_echoes = true;
         }
         let silence = self.drive_silence().max(std::time::Duration::from_millis(250));
-        if !self.resync_echoes && self.echoes.resync_due(now, silence).is_none() {
-            return;
+        let due = self.echoes.resync_due(now, silence);
+        if !self.resync_echoes {
+            match due {
+                None => return,
+                Some(Resync::Behind) if self.last_behind_resync.is_some_and(|t| now.duration_since(t) < silence) => {
+                    self.counters.echo_resyncs_held_back += 1;
+                    return;
+                }
+                Some(Resync::Behind) => self.last_behind_resync = Some(now),
+                Some(Resync::Silent) => {}
+            }
         }
         let c = &self.s.can;
-        match crate::bus::Bus::open_master_at(self.ifindex, c.node, c.sync_id, self.s.lockstep) {
-            Ok(bus) => {
-                self.bus = bus;
-                self.rx_dropped = 0;
-                self.counters.echo_resyncs += 1;
-                self.counters.echoes_written_off += u64::from(self.echoes.restart(now));
-                self.resync_echoes = false;
-            }
+        let bus = match crate::bus::Bus::open_master_at(self.ifindex, c.node, c.sync_id, self.s.lockstep) {
+            Ok(bus) => bus,
             // The old socket stays (its count untrusted, so its cycles keep no TPDO); tried again
             // next cycle.
-            Err(_) => self.counters.echo_resync_failures += 1,
+            Err(_) => {
+                self.counters.echo_resync_failures += 1;
+                return;
+            }
+        };
+        let bound = realtime_ns();
+        let old = std::mem::replace(&mut self.bus, bus);
+        // What the old socket still holds, with the old count (its echoes settle it); what came
+        // after the new socket was bound is on the new one too.
+        while let Ok(Some((f, ts, from))) = old.try_recv_stamped() {
+            if ts.sw == 0 || ts.sw < bound {
+                self.handle_outside_cycle(f, ts, from);
+            }
         }
+        drop(old);
+        self.rx_dropped = 0;
+        self.counters.echo_resyncs += 1;
+        let owed = self.echoes.restart(Instant::now());
+        self.counters.echoes_written_off += u64::from(owed);
+        // Their echoes, if they still come, come to the new socket as another socket's.
+        (self.stale_echoes, self.stale_until) = (owed, Instant::now() + silence);
+        self.resync_echoes = false;
     }
 
     fn count_status_bits(&mut self) {

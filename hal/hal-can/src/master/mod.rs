@@ -166,6 +166,10 @@ pub struct Counters {
     /// Opening the new socket failed (tried again next cycle).
     #[serde(default)]
     pub echo_resync_failures: u64,
+    /// Cycles with only earlier SYNCs' echoes within the silence time of the last time the count
+    /// was started afresh for one: the echoes come back more than a cycle late, steadily.
+    #[serde(default)]
+    pub echo_resyncs_held_back: u64,
     /// Frames the kernel dropped on the master's socket because its receive queue was full
     /// (SO_RXQ_OVFL).
     #[serde(default)]
@@ -267,6 +271,12 @@ pub struct CanHal {
     rx_dropped: u32,
     /// The interface's index, to open the socket again without allocating.
     ifindex: u32,
+    /// When the echo count was last started afresh for a cycle that had only earlier echoes.
+    last_behind_resync: Option<Instant>,
+    /// Echoes still owed to the old socket when the count was started afresh, and until when
+    /// one that comes (marked as another socket's) is taken for one of them.
+    stale_echoes: u32,
+    stale_until: Instant,
     /// Test hook: the next echo of our SYNC is lost, as an adapter that drops it would.
     #[cfg(feature = "test-hooks")]
     lose_echo: bool,
@@ -404,6 +414,9 @@ impl CanHal {
             resync_echoes: false,
             rx_dropped: 0,
             ifindex,
+            last_behind_resync: None,
+            stale_echoes: 0,
+            stale_until: Instant::now(),
             #[cfg(feature = "test-hooks")]
             lose_echo: false,
             waiting: Default::default(),
@@ -564,7 +577,7 @@ impl CanHal {
                 if let Received::Data { id, len, data } = f
                     && id == rpdo
                 {
-                    if data[..len] == sent[..] {
+                    if from == crate::bus::Origin::Own && data[..len] == sent[..] {
                         return;
                     }
                     continue;
@@ -626,6 +639,12 @@ impl Hal for CanHal {
             self.warn(format!(
                 "{} SYNC frames from another program on this computer came while the walk ran (a second master, or cansend): the drive answers its SYNCs too",
                 self.counters.local_syncs
+            ));
+        }
+        if self.counters.echo_resyncs_held_back > 0 {
+            self.warn(format!(
+                "{} of the walk's cycles had only earlier SYNCs' echoes: SYNC echoes come back more than a cycle late (SYNC waits behind other frames in the adapter, or the adapter's echo path is slow); their TPDOs were not used",
+                self.counters.echo_resyncs_held_back
             ));
         }
         if self.counters.no_echo_cycles > 0 {
