@@ -792,6 +792,36 @@ fn a_lost_sync_echo_does_not_blind_the_master() {
     assert_eq!(hal.last_fault(), None, "{c2:?}");
 }
 
+/// A drive that leaves NMT operational just before an activation (as it does when its consumer
+/// times out while the bus is saturated: 0x1029:1), before any heartbeat of it says so: the
+/// activation's own check still sees it operational, the walk gets no TPDOs, and the drive's
+/// next heartbeat shows pre-operational. The master boots it again and the walk succeeds,
+/// instead of waiting out the enable timeout and failing with no TPDO (seen once in CI, in the
+/// full-transmit-queue test).
+#[test]
+fn a_drive_that_left_operational_before_the_walk_is_booted_again() {
+    need_vcan0();
+    let n = node();
+    let _drive = DriveThread::start(n);
+    let mut hal = CanHal::open(settings(n, true)).unwrap();
+    hal.activate().unwrap();
+    cycles(&mut hal, 10, 0.0);
+    hal.safe_stop().unwrap();
+    let other = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    let (id, f) = hal_can::nmt(hal_can::Nmt::PreOperational, n);
+    other.send(id, &f).unwrap();
+    hal.activate().unwrap_or_else(|e| panic!("{e:?} {:?}", hal.counters()));
+    assert!(
+        hal.boot_warnings().iter().any(|w| w.contains("left NMT operational") && w.contains("during the walk")),
+        "{:?}",
+        hal.boot_warnings()
+    );
+    let m = cycles(&mut hal, 10, 0.0);
+    assert!(!m.held, "{:?}", hal.counters());
+    // What happened stays on record: the drive's heartbeat out of operational.
+    assert_eq!(hal.last_fault(), Some(hal_can::master::MasterFault::Heartbeat { last_state: 0x7F }));
+}
+
 // ---- Units and polarity ------------------------------------------------------------------------
 
 /// A PD position loop in lockstep to 1 rad against a drive `adjust`ed so, with a master of

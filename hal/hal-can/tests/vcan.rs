@@ -267,13 +267,21 @@ fn a_full_transmit_queue_is_counted_and_not_fatal() {
     // The queue drains: the master recovers after a safe stop and a new activation.
     assert!(sh("tc qdisc del dev vcan1 root"));
     hal.safe_stop().unwrap();
-    hal.activate().unwrap_or_else(|e| panic!("re-activation after the queue drained: {e:?}"));
+    if let Err(e) = hal.activate() {
+        let c = *hal.counters();
+        drop(hal);
+        panic!("re-activation after the queue drained: {e:?}; master {c:?}; drive {:?}", drive.finish());
+    }
     for k in 120..130 {
         hal.read(k, &mut m).unwrap();
         hal.write(k, 0.1).unwrap();
     }
+    let c2 = *hal.counters();
     drop(hal);
-    drop(drive);
+    let r = drive.finish();
     let _ = sh("ip link del vcan1");
-    eprintln!("ENOBUFS counted: {}, errors returned: {errors}", c.tx_enobufs);
+    eprintln!(
+        "ENOBUFS counted: {}, errors returned: {errors}; master {c2:?}; drive faults {:?} nmt {}",
+        c.tx_enobufs, r.faults, r.nmt_commands
+    );
 }

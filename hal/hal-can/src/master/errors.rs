@@ -38,6 +38,12 @@ pub enum BootError {
     NotOperational {
         node: u8,
     },
+    /// The drive's heartbeat showed it out of NMT operational during the walk (its reaction to a
+    /// lost master, 0x1029:1, taken after the activation's check), with no TPDOs: `state`.
+    LeftOperational {
+        node: u8,
+        state: u8,
+    },
     /// The drive never answered a SYNC with its TPDOs.
     NoTpdo {
         node: u8,
@@ -124,6 +130,10 @@ impl std::fmt::Display for BootError {
                 )
             }
             BootError::NotOperational { node } => write!(f, "node {node} did not report NMT operational"),
+            BootError::LeftOperational { node, state } => write!(
+                f,
+                "node {node} left NMT operational during the walk (heartbeat state 0x{state:02X}) and was booted again, and left it again"
+            ),
             BootError::NoTpdo { node, syncs } => write!(
                 f,
                 "no TPDO1/TPDO2 from node {node} after {syncs} SYNCs (are its TPDOs enabled and synchronous, is it operational?)"
@@ -250,6 +260,7 @@ impl HalError for CanError {
                 BootError::NoBootUp { .. }
                 | BootError::SdoTimeout { .. }
                 | BootError::NotOperational { .. }
+                | BootError::LeftOperational { .. }
                 | BootError::NoTpdo { .. }
                 | BootError::LateTpdos { .. },
             ) => ErrorKind::Timeout,

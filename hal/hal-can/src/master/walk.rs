@@ -47,8 +47,27 @@ impl CanHal {
     }
 
     /// Boots if needed, arms the drive's heartbeat consumer and walks the power state machine up
-    /// (or, not energising, to switch-on disabled).
+    /// (or, not energising, to switch-on disabled). A drive whose heartbeat shows, during the
+    /// walk, that it has left NMT operational (its heartbeat saying so had not come before the
+    /// activation) is booted again, once.
     pub fn enable(&mut self) -> Result<(), BootError> {
+        match self.enable_once() {
+            Err(BootError::LeftOperational { state, .. }) => {
+                self.booted = false;
+                self.guarding = false;
+                self.last_drive_hb = None;
+                let r = self.enable_once();
+                // After the boot, which starts the warnings afresh.
+                self.warn(format!(
+                    "the drive left NMT operational (state 0x{state:02X}) during the walk: booted again"
+                ));
+                r
+            }
+            r => r,
+        }
+    }
+
+    fn enable_once(&mut self) -> Result<(), BootError> {
         // A drive that left NMT operational (its reaction to a lost master, 0x1029:1) or whose
         // heartbeat stopped is booted again: its configuration cannot be trusted.
         let watched = self.drive_heartbeat || self.supervision == Supervision::NodeGuarding;
@@ -113,6 +132,9 @@ impl CanHal {
                         self.send_rpdo(cw, 0);
                     }
                 }
+            }
+            if !ok && watched && self.drive_nmt & 0x7F != 0x05 {
+                return Err(BootError::LeftOperational { node: self.s.can.node, state: self.drive_nmt & 0x7F });
             }
             if Instant::now() > until {
                 if answered == 0 {
