@@ -755,6 +755,17 @@ fn a_sync_from_another_node_is_never_taken_for_the_masters_echo() {
     assert_eq!(hal.last_fault(), None, "{c:?}");
 }
 
+/// A default drive, its master activated and ten lockstep cycles run.
+fn running_in_lockstep() -> (DriveThread, CanHal, u8) {
+    need_vcan0();
+    let n = node();
+    let drive = DriveThread::start(n);
+    let mut hal = CanHal::open(settings(n, true)).unwrap();
+    hal.activate().unwrap();
+    cycles(&mut hal, 10, 0.0);
+    (drive, hal, n)
+}
+
 /// An adapter that loses one SYNC echo (a failed USB transfer; the kernel took the SYNC): from
 /// then on each cycle's own echo would pass for the earlier SYNC's, and the master would use no
 /// TPDO again. It starts its echo count afresh on a new socket after one such cycle, within the
@@ -764,12 +775,7 @@ fn a_sync_from_another_node_is_never_taken_for_the_masters_echo() {
 #[cfg(feature = "test-hooks")]
 #[test]
 fn a_lost_sync_echo_does_not_blind_the_master() {
-    need_vcan0();
-    let n = node();
-    let _drive = DriveThread::start(n);
-    let mut hal = CanHal::open(settings(n, true)).unwrap();
-    hal.activate().unwrap();
-    cycles(&mut hal, 10, 0.0);
+    let (_drive, mut hal, _) = running_in_lockstep();
     let before = *hal.counters();
     hal.lose_next_echo();
     let mut m = Measurement::default();
@@ -800,12 +806,7 @@ fn a_lost_sync_echo_does_not_blind_the_master() {
 /// full-transmit-queue test).
 #[test]
 fn a_drive_that_left_operational_before_the_walk_is_booted_again() {
-    need_vcan0();
-    let n = node();
-    let _drive = DriveThread::start(n);
-    let mut hal = CanHal::open(settings(n, true)).unwrap();
-    hal.activate().unwrap();
-    cycles(&mut hal, 10, 0.0);
+    let (_drive, mut hal, n) = running_in_lockstep();
     hal.safe_stop().unwrap();
     let other = hal_can::bus::Bus::open_all("vcan0").unwrap();
     let (id, f) = hal_can::nmt(hal_can::Nmt::PreOperational, n);
