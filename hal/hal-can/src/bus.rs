@@ -435,24 +435,19 @@ impl Bus {
 
     /// Waits up to `timeout` for a frame; `None` on timeout.
     pub fn recv(&self, timeout: Duration) -> io::Result<Option<Received>> {
-        let until = std::time::Instant::now() + timeout;
-        loop {
-            if let Some(f) = self.try_recv()? {
-                return Ok(Some(f));
-            }
-            let left = until.saturating_duration_since(std::time::Instant::now());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            self.wait_readable(left.as_nanos() as u64)?;
-        }
+        self.wait_for(timeout, Self::try_recv)
     }
 
     /// As [`Bus::recv`], with the times and the origin of [`Bus::try_recv_stamped`].
     pub fn recv_stamped(&self, timeout: Duration) -> io::Result<Option<(Received, Stamp, Origin)>> {
+        self.wait_for(timeout, Self::try_recv_stamped)
+    }
+
+    /// Reads with `read` until it gives a frame or `timeout` has passed, blocking in between.
+    fn wait_for<T>(&self, timeout: Duration, read: impl Fn(&Self) -> io::Result<Option<T>>) -> io::Result<Option<T>> {
         let until = std::time::Instant::now() + timeout;
         loop {
-            if let Some(f) = self.try_recv_stamped()? {
+            if let Some(f) = read(self)? {
                 return Ok(Some(f));
             }
             let left = until.saturating_duration_since(std::time::Instant::now());
