@@ -95,14 +95,19 @@ pub fn probe(config: &Path, timeout: f64) -> Result<()> {
     anyhow::bail!("no state sample of deployment {d} within {timeout} s")
 }
 
-/// The CAN master's settings from a config. Lockstep waits for the TPDOs up to 0.1 s
-/// (or the stall timeout, if shorter) instead of a fraction of the period.
+/// The longest lockstep wait for a cycle's TPDOs, in seconds.
+pub const LOCKSTEP_WAIT: f64 = 0.5;
+
+/// The CAN master's settings from a config. Lockstep waits for the TPDOs up to
+/// [`LOCKSTEP_WAIT`] (or the stall timeout, if shorter) instead of a fraction of the period:
+/// it pays that only for an answer that never comes, and a loaded or emulated machine can hold
+/// a frame up for more than 0.1 s.
 pub fn master_settings(cfg: &afc_config::Config, lockstep: bool, energise: bool) -> hal_can::master::MasterSettings {
     hal_can::master::MasterSettings {
         can: cfg.runtime.can.clone(),
         period: std::time::Duration::from_secs_f64(cfg.run.sample_period),
         lockstep,
-        lockstep_wait: std::time::Duration::from_secs_f64(cfg.runtime.stall_timeout.min(0.1)),
+        lockstep_wait: std::time::Duration::from_secs_f64(cfg.runtime.stall_timeout.min(LOCKSTEP_WAIT)),
         order: cfg.plant.order().min(2),
         energise,
     }
