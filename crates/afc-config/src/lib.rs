@@ -182,6 +182,9 @@ pub struct RuntimeConfig {
     pub logger_priority: Option<u8>,
     pub hal_cpu: Option<usize>,
     pub controller_cpu: Option<usize>,
+    /// The CPU the logger is pinned to outside lockstep (none: any). On the loops' CPU when they
+    /// share one, the samples' shared memory stays in that CPU's cache.
+    pub logger_cpu: Option<usize>,
     pub lock_memory: bool,
     pub mcap: bool,
     /// The MCAP messages' encoding.
@@ -975,6 +978,7 @@ fn validate_runtime(
         logger_priority: rt.logger_priority,
         hal_cpu: rt.hal_cpu,
         controller_cpu: rt.controller_cpu,
+        logger_cpu: rt.logger_cpu,
         lock_memory: rt.lock_memory,
         mcap: l.mcap,
         log_encoding: l.encoding,

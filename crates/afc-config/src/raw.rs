@@ -356,6 +356,7 @@ pub struct Realtime {
     pub logger_priority: Option<u8>,
     pub hal_cpu: Option<usize>,
     pub controller_cpu: Option<usize>,
+    pub logger_cpu: Option<usize>,
     pub lock_memory: bool,
 }
 
@@ -367,6 +368,7 @@ impl Default for Realtime {
             logger_priority: Some(1),
             hal_cpu: None,
             controller_cpu: None,
+            logger_cpu: None,
             lock_memory: true,
         }
     }

@@ -237,6 +237,9 @@ pub struct LoggerReport {
     pub sched_policy: String,
     #[serde(default)]
     pub sched_priority: i32,
+    /// The CPUs the logger could run on (`realtime.logger_cpu`; all of them when unset).
+    #[serde(default)]
+    pub cpus: Vec<usize>,
     pub state: TopicCount,
     pub command: TopicCount,
     pub hal_status: TopicCount,

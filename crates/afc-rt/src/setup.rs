@@ -76,6 +76,18 @@ pub fn prefault_stack() {
     core::hint::black_box(&buf);
 }
 
+/// The CPUs the calling thread may run on (its affinity mask).
+pub fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity(2) fills at most its size.
+    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+    // SAFETY: `set` is a valid, writable cpu_set_t of the size passed.
+    if unsafe { libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) } != 0 {
+        return Vec::new();
+    }
+    // SAFETY: CPU_ISSET reads the set within its bounds (c < CPU_SETSIZE).
+    (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect()
+}
+
 /// The calling thread's scheduling policy and priority, as the kernel reports them.
 pub fn current_policy() -> (String, i32) {
     // SAFETY: sched_getscheduler(2) on the calling thread (pid 0) reads no memory of ours.

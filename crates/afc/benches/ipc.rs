@@ -2,10 +2,12 @@
 //! side by side in one run. Prints Markdown tables for BENCHMARKS.md.
 //!
 //! 1. A bare iceoryx2 ping-pong of the same payloads between two processes, both sides polling or
-//!    both blocking on events, on CPUs apart and on one shared CPU: the floor of each mode.
+//!    both blocking on events, on CPUs apart and on one shared CPU: the floor of each mode. The
+//!    blocking ones are paced at 1 kHz like the loop (`AFC_BENCH_PERIOD_US`).
 //! 2. The real pipeline (`afc run`, HAL, controller and logger processes) in real time at 1 kHz
 //!    for `AFC_BENCH_SECONDS` (default 20) per placement: CPUs apart with the controller polling
-//!    and the HAL spinning briefly, CPUs apart blocking, one shared CPU blocking. Per run: the
+//!    and the HAL spinning briefly, CPUs apart blocking, one shared CPU blocking (with the logger
+//!    on another CPU, and on the loops' CPU too: `realtime.logger_cpu`). Per run: the
 //!    round trip (state published to command received), the misses, and the CPU each loop's
 //!    process used per cycle (from /proc, the same way for every binary).
 //! 3. With `AFC_BENCH_BASELINE=/path/to/an/older/afc`, the same placements run with that binary too
@@ -82,9 +84,11 @@ fn pong(deployment: &str, blocking: bool, cpu: Option<usize>) {
     }
 }
 
-/// Microseconds between blocking round trips (`AFC_BENCH_PAUSE_US`, default 200).
-fn pause_us() -> u64 {
-    std::env::var("AFC_BENCH_PAUSE_US").ok().and_then(|s| s.parse().ok()).unwrap_or(200)
+/// The period of the blocking round trips in us (`AFC_BENCH_PERIOD_US`, default 1000: paced like
+/// the 1 kHz loop it is the baseline of, from an absolute clock, so each round trip starts from
+/// the same cold caches and sleeping peer as the pipeline's).
+fn period_us() -> u64 {
+    std::env::var("AFC_BENCH_PERIOD_US").ok().and_then(|s| s.parse().ok()).unwrap_or(1000)
 }
 
 /// The ping side: `N` round trips, polling or blocking for each answer.
@@ -117,7 +121,13 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
         std::thread::sleep(Duration::from_millis(1));
     }
     let mut lat = Latency::new("rtt");
+    let clock = afc_rt::clock::LoopClock::starting_in(period_us() * 1000, 1_000_000);
     for i in 0..N + 1000 {
+        if blocking {
+            // Paced like the loop: the pong is asleep when the next state comes, so every round
+            // trip pays both wake-ups.
+            clock.wait(i);
+        }
         let t0 = now_ns();
         publ.send_copy(StateSample { seq: i, ..StateSample::default() }).unwrap();
         let _ = notifier.notify();
@@ -138,11 +148,6 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
         }
         if i >= 1000 {
             lat.record(now_ns() - t0);
-        }
-        if blocking {
-            // A pause between round trips, as the 1 kHz loop has: the pong is asleep when the
-            // next state comes, so every round trip pays both wake-ups.
-            std::thread::sleep(Duration::from_micros(pause_us()));
         }
     }
     publ.send_copy(StateSample { seq: u64::MAX, ..StateSample::default() }).unwrap();
@@ -305,7 +310,8 @@ fn placements(last: usize) -> Vec<(&'static str, String)> {
             format!("{apart}[ipc]\nwait = \"poll\"\npoll_lead = 0.00005\nhal_spin = 0.00005\n"),
         ),
         ("CPUs apart, both blocking", apart.clone()),
-        ("one CPU, both blocking", shared.clone()),
+        ("one CPU, both blocking, logger elsewhere", shared.clone()),
+        ("one CPU, both blocking, logger on it too", format!("{shared}logger_cpu = {last}\n")),
     ]
 }
 
@@ -347,7 +353,15 @@ fn main() {
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
     let mut current = Vec::new();
     for (i, (name, extra)) in placements(last).into_iter().enumerate() {
-        let pin = extra.split("[ipc]").next().unwrap_or("").to_string();
+        // The baseline gets the loops' CPUs only (it knows no [ipc] keys nor realtime.logger_cpu).
+        let pin: String = extra
+            .split("[ipc]")
+            .next()
+            .unwrap_or("")
+            .lines()
+            .filter(|l| !l.starts_with("logger_cpu"))
+            .map(|l| format!("{l}\n"))
+            .collect();
         let mut runs = vec![("this build", realtime(&me, &format!("p{i}"), &extra, seconds))];
         if let Some(b) = &baseline {
             // The baseline with the same CPUs and its own waiting defaults.

@@ -21,12 +21,16 @@ pub fn run(path: &Path) -> Result<()> {
 fn machine_warnings(cfg: &Config) -> Vec<String> {
     let rt = &cfg.runtime;
     let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-    [("realtime.hal_cpu", rt.hal_cpu), ("realtime.controller_cpu", rt.controller_cpu)]
-        .into_iter()
-        .filter_map(|(key, cpu)| cpu.filter(|&c| c >= n).map(|c| (key, c)))
-        .map(|(key, c)| format!("{key} = {c}, but this machine has CPUs 0..={}: pinning will fail", n - 1))
-        .chain(adapter_mismatch(cfg))
-        .collect()
+    [
+        ("realtime.hal_cpu", rt.hal_cpu),
+        ("realtime.controller_cpu", rt.controller_cpu),
+        ("realtime.logger_cpu", rt.logger_cpu),
+    ]
+    .into_iter()
+    .filter_map(|(key, cpu)| cpu.filter(|&c| c >= n).map(|c| (key, c)))
+    .map(|(key, c)| format!("{key} = {c}, but this machine has CPUs 0..={}: pinning will fail", n - 1))
+    .chain(adapter_mismatch(cfg))
+    .collect()
 }
 
 /// A CAN interface of this machine set to another bit rate than the config's (the HAL refuses to

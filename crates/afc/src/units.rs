@@ -1,5 +1,5 @@
 //! `afc units CONFIG`: the systemd drop-ins that pin a deployment's units to the CPUs its
-//! configuration names (`[realtime] hal_cpu`, `controller_cpu`), so CPUAffinity matches the config.
+//! configuration names (`[realtime] hal_cpu`, `controller_cpu`, `logger_cpu`), so CPUAffinity matches the config.
 
 use std::path::Path;
 
@@ -11,7 +11,7 @@ pub fn run(config: &Path, out: &Path) -> Result<()> {
     let rt = &cfg.runtime;
     let name = &rt.deployment;
     let mut written = Vec::new();
-    for (unit, cpu) in [("afc-hal", rt.hal_cpu), ("afc-controller", rt.controller_cpu)] {
+    for (unit, cpu) in [("afc-hal", rt.hal_cpu), ("afc-controller", rt.controller_cpu), ("afc-logger", rt.logger_cpu)] {
         let dir = out.join(format!("{unit}@{name}.service.d"));
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("afc-cpu.conf");

@@ -9,7 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use afc_report::{Cause, HalReport, MissRun, RunSummary};
+use afc_report::{Cause, HalReport, LoggerReport, MissRun, RunSummary};
 use serde_json::Value;
 
 mod common;
@@ -512,12 +512,15 @@ fn both_loops_on_one_cpu_apply_their_commands() {
     let _g = serial();
     // The placement that used to miss every cycle: the HAL spinning at SCHED_FIFO 80 kept the
     // controller (79) off their shared CPU until each deadline had passed. Both now block.
+    // The logger shares their CPU (realtime.logger_cpu), below them.
     let cpu = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
-    let extra = format!("[realtime]\nhal_cpu = {cpu}\ncontroller_cpu = {cpu}\n");
+    let extra = format!("[realtime]\nhal_cpu = {cpu}\ncontroller_cpu = {cpu}\nlogger_cpu = {cpu}\n");
     let (cfg, out, _) = test_config("ex1-pendulum-thm2", "onecpu", &extra);
     let run = finish(spawn_run(&cfg, &out, &["--duration", "3"]));
     let hal = hal_report(&out);
     assert_eq!(run.cycles, 3000);
+    assert_eq!(run.loggers[0].cpus, [cpu], "the logger was not pinned");
+    assert_eq!(run.loggers[0].samples_lost, 0);
     // Behaviour, not timing: most commands arrive and are applied (this shared VM misses a few
     // per cent in bad minutes; the spinning HAL missed all 3000).
     assert!(run.commands_applied >= 1500, "applied {} of 3000 ({} misses)", run.commands_applied, run.deadline_misses);
@@ -527,6 +530,24 @@ fn both_loops_on_one_cpu_apply_their_commands() {
     let hal_cpu = hal.loop_cpu_s / hal.loop_wall_s;
     let ctrl_cpu = run.controllers[0].loop_cpu_s / run.controllers[0].loop_wall_s;
     assert!(hal_cpu < 0.5 && ctrl_cpu < 0.5, "CPU shares: HAL {hal_cpu:.2}, controller {ctrl_cpu:.2}");
+}
+
+#[test]
+fn a_lockstep_run_leaves_the_logger_off_the_loops_cpu() {
+    let _g = serial();
+    // In lockstep the loops run back to back on their CPU: a logger pinned there would get no
+    // time and lose samples, so realtime.logger_cpu is not applied, and the run says so.
+    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cpu = n - 1;
+    let extra = format!("[realtime]\nhal_cpu = {cpu}\ncontroller_cpu = {cpu}\nlogger_cpu = {cpu}\n");
+    let (cfg, out, _) = test_config("ex1-pendulum-thm2", "lockcpu", &extra);
+    let o = afc().arg("run").arg(&cfg).args(["--lockstep", "--duration", "2", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("realtime.logger_cpu = {cpu} not applied in lockstep")), "{err}");
+    let logger: LoggerReport = afc_report::read(&out.join("logger-report-afc.json")).unwrap();
+    assert_eq!(logger.cpus, (0..n).collect::<Vec<_>>());
+    assert_eq!((logger.samples_logged, logger.samples_lost), (3 * 2000, 0));
 }
 
 #[test]

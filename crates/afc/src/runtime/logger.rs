@@ -372,12 +372,19 @@ fn replay_topics(
 }
 
 /// Above every best-effort process, below the loops (`realtime.logger_priority`): whatever else
-/// runs on the machine (a build, a VM) cannot starve the logger into losing samples. The policy
-/// and priority it got.
-fn above_best_effort(priority: Option<u8>) -> (String, i32) {
+/// runs on the machine (a build, a VM) cannot starve the logger into losing samples. On
+/// `realtime.logger_cpu` if set, except in lockstep: there the loops run back to back and would
+/// leave a logger on their CPU no time. The policy and priority it got.
+fn above_best_effort(rt: &afc_config::RuntimeConfig, lockstep: bool) -> (String, i32) {
+    let cpu = rt.logger_cpu.filter(|_| !lockstep);
+    if lockstep && let Some(c) = rt.logger_cpu {
+        eprintln!(
+            "afc logger: realtime.logger_cpu = {c} not applied in lockstep (the loops leave no time on their CPU)"
+        );
+    }
     super::realtime_setup(
         "logger",
-        &afc_rt::setup::RtRequest { fifo_priority: priority, cpu: None, lock_memory: false },
+        &afc_rt::setup::RtRequest { fifo_priority: rt.logger_priority, cpu, lock_memory: false },
     );
     afc_rt::setup::current_policy()
 }
@@ -445,7 +452,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let (mut starts, mut changes) = replay_topics(&services, &live)?;
     let meta = run_metadata(&args.role.config, &text, &cfg);
     let mut mcap = if rt.mcap { Some(LogFiles::open(dir, &stem, rt, meta)?) } else { None };
-    let (sched_policy, sched_priority) = above_best_effort(rt.logger_priority);
+    let (sched_policy, sched_priority) = above_best_effort(rt, args.role.lockstep);
 
     let offset = realtime_offset_ns();
     let mut buf = String::with_capacity(1024);
@@ -503,6 +510,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         cpu_s: afc_rt::clock::process_cpu_ns() as f64 * 1e-9,
         sched_policy,
         sched_priority,
+        cpus: afc_rt::setup::allowed_cpus(),
         state: st,
         command: cm,
         hal_status: hs,
