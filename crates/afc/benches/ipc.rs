@@ -368,9 +368,15 @@ fn main() {
             runs.push(("baseline", realtime(b, &format!("b{i}"), &pin, seconds)));
         }
         for (who, f) in &runs {
+            // A run whose commands all came too late has no round trip to show: it says so.
+            let rtt = if f.round_trip.count == 0 {
+                "no answer in time | -".to_string()
+            } else {
+                format!("{:.2} | {:.2}", f.round_trip.p50_us, f.round_trip.p99_us)
+            };
             println!(
-                "| {who} | {name} | {:.2} | {:.2} | {} | {} | {:.1} | {:.1} |",
-                f.round_trip.p50_us, f.round_trip.p99_us, f.misses, f.cycles, f.hal_cpu_us, f.ctrl_cpu_us
+                "| {who} | {name} | {rtt} | {} | {} | {:.1} | {:.1} |",
+                f.misses, f.cycles, f.hal_cpu_us, f.ctrl_cpu_us
             );
         }
         current.push((name, runs));
@@ -386,8 +392,10 @@ fn main() {
             &bare_block
         };
         print!("{name}: round trip p50 {:.2}x the bare ping-pong of its mode", f.round_trip.p50_us / vs.p50_us);
-        if let Some((_, b)) = runs.get(1) {
-            print!(", {:.2}x the baseline's", f.round_trip.p50_us / b.round_trip.p50_us);
+        match runs.get(1) {
+            Some((_, b)) if b.round_trip.count == 0 => print!(", the baseline answered no cycle in time"),
+            Some((_, b)) => print!(", {:.2}x the baseline's", f.round_trip.p50_us / b.round_trip.p50_us),
+            None => {}
         }
         println!();
     }
