@@ -1126,6 +1126,13 @@ fn can_settings(
     if c.max_missing_tpdo > 1000 {
         return Err(err("can.max_missing_tpdo", format!("must be at most 1000, got {}", c.max_missing_tpdo)));
     }
+    if check_plan && c.max_missing_tpdo < 2 {
+        warnings.push(format!(
+            "can.max_missing_tpdo = {}: an adapter that loses one SYNC echo (a failed USB transfer, a queue flushed at a \
+             bus-off restart) costs the master two cycles' TPDOs, so one lost echo faults the loop; 2 or more rides it out",
+            c.max_missing_tpdo
+        ));
+    }
     if v.priority.is_some_and(|p| p > 99) {
         return Err(err(
             "vdrive.priority",

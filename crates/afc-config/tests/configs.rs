@@ -183,6 +183,20 @@ fn placements_that_cannot_work_are_named_with_the_fix() {
 }
 
 #[test]
+fn a_tpdo_allowance_that_one_lost_echo_uses_up_is_warned_of() {
+    let can = |n: u32| {
+        let text = format!("{BASE}\n[hal]\nbackend = \"can\"\n[can]\nmax_missing_tpdo = {n}\n");
+        Config::parse(&text, Path::new("c.toml")).unwrap_or_else(|e| panic!("{e}")).warnings
+    };
+    let w = can(1);
+    assert!(w.iter().any(|w| w.starts_with("can.max_missing_tpdo = 1: ") && w.contains("two cycles")), "{w:?}");
+    assert!(!can(2).iter().any(|w| w.contains("max_missing_tpdo")), "{:?}", can(2));
+    // The simulator has no echo to lose.
+    let sim = Config::parse(&format!("{BASE}\n[can]\nmax_missing_tpdo = 0\n"), Path::new("s.toml")).unwrap();
+    assert!(!sim.warnings.iter().any(|w| w.contains("max_missing_tpdo")), "{:?}", sim.warnings);
+}
+
+#[test]
 fn hold_is_refused_for_a_real_drive_and_limits_are_checked() {
     let can = format!("{BASE}\n[hal]\nbackend = \"can\"\nsafe_reaction = \"hold\"\n");
     let e = Config::parse(&can, Path::new("c.toml")).unwrap_err();
