@@ -537,8 +537,7 @@ fn a_lockstep_run_leaves_the_logger_off_the_loops_cpu() {
     let _g = serial();
     // In lockstep the loops run back to back on their CPU: a logger pinned there would get no
     // time and lose samples, so realtime.logger_cpu is not applied, and the run says so.
-    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let cpu = n - 1;
+    let cpu = *afc_rt::setup::allowed_cpus().last().unwrap();
     let extra = format!("[realtime]\nhal_cpu = {cpu}\ncontroller_cpu = {cpu}\nlogger_cpu = {cpu}\n");
     let (cfg, out, _) = test_config("ex1-pendulum-thm2", "lockcpu", &extra);
     let o = afc().arg("run").arg(&cfg).args(["--lockstep", "--duration", "2", "--out"]).arg(&out).output().unwrap();
@@ -546,7 +545,8 @@ fn a_lockstep_run_leaves_the_logger_off_the_loops_cpu() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(&format!("realtime.logger_cpu = {cpu} not applied in lockstep")), "{err}");
     let logger: LoggerReport = afc_report::read(&out.join("logger-report-afc.json")).unwrap();
-    assert_eq!(logger.cpus, (0..n).collect::<Vec<_>>());
+    // The CPUs this test may use (a cpuset or taskset may allow fewer than the machine has).
+    assert_eq!(logger.cpus, afc_rt::setup::allowed_cpus());
     assert_eq!((logger.samples_logged, logger.samples_lost), (3 * 2000, 0));
 }
 
