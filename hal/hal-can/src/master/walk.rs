@@ -10,6 +10,8 @@ use super::plan::Supervision;
 use super::{CanHal, MasterFault};
 use crate::DriveState;
 
+/// NMT state "operational" in a heartbeat or guarding answer (CiA 301).
+const NMT_OPERATIONAL: u8 = 0x05;
 const REMOTE: u16 = 1 << 9;
 
 impl CanHal {
@@ -53,9 +55,7 @@ impl CanHal {
     pub fn enable(&mut self) -> Result<(), BootError> {
         match self.enable_once() {
             Err(BootError::LeftOperational { state, .. }) => {
-                self.booted = false;
-                self.guarding = false;
-                self.last_drive_hb = None;
+                self.forget_boot();
                 let r = self.enable_once();
                 // After the boot, which starts the warnings afresh.
                 self.warn(format!(
@@ -67,21 +67,32 @@ impl CanHal {
         }
     }
 
+    /// The drive's last NMT state from its heartbeat or guarding answer (without the toggle bit).
+    fn drive_nmt_state(&self) -> u8 {
+        self.drive_nmt & 0x7F
+    }
+
+    /// Makes the next activation boot the drive again and watch it afresh.
+    fn forget_boot(&mut self) {
+        self.booted = false;
+        self.guarding = false;
+        self.last_drive_hb = None;
+    }
+
     fn enable_once(&mut self) -> Result<(), BootError> {
         // A drive that left NMT operational (its reaction to a lost master, 0x1029:1) or whose
         // heartbeat stopped is booted again: its configuration cannot be trusted.
         let watched = self.drive_heartbeat || self.supervision == Supervision::NodeGuarding;
         if self.booted
             && watched
-            && (self.drive_nmt & 0x7F != 0x05 || matches!(self.pending_fault, Some(MasterFault::Heartbeat { .. })))
+            && (self.drive_nmt_state() != NMT_OPERATIONAL
+                || matches!(self.pending_fault, Some(MasterFault::Heartbeat { .. })))
         {
             self.warn(format!(
                 "the drive was not operational (NMT state 0x{:02X}) at activation: booted again",
-                self.drive_nmt & 0x7F
+                self.drive_nmt_state()
             ));
-            self.booted = false;
-            self.guarding = false;
-            self.last_drive_hb = None;
+            self.forget_boot();
         }
         if !self.booted {
             self.boot()?;
@@ -133,8 +144,8 @@ impl CanHal {
                     }
                 }
             }
-            if !ok && watched && self.drive_nmt & 0x7F != 0x05 {
-                return Err(BootError::LeftOperational { node: self.s.can.node, state: self.drive_nmt & 0x7F });
+            if !ok && watched && self.drive_nmt_state() != NMT_OPERATIONAL {
+                return Err(BootError::LeftOperational { node: self.s.can.node, state: self.drive_nmt_state() });
             }
             if Instant::now() > until {
                 if answered == 0 {
