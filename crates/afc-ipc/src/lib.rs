@@ -1048,6 +1048,19 @@ pub fn wait_event_until(listener: &iceoryx2::port::listener::Listener<ipc::Servi
     afc_rt::clock::wait_readable_until(fd, deadline_ns) == afc_rt::clock::Readable::Yes
 }
 
+/// Blocks until `listener` has an event or `timer` an expiry not yet cleared (see
+/// [`afc_rt::clock::wait_readable_or_expiry`]: the wait arms no timer of its own); `None` if a
+/// signal came first. Events are left pending, as by [`wait_event_until`].
+pub fn wait_event_or_expiry(
+    listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    timer: &afc_rt::clock::PeriodicTimer,
+) -> Option<afc_rt::clock::Ready> {
+    // SAFETY: as in `wait_event_until`: the descriptor is used for this one call while `listener`
+    // is borrowed; it is neither stored nor closed here.
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    afc_rt::clock::wait_readable_or_expiry(fd, timer)
+}
+
 /// Consumes the pending events of `listener` (non-blocking); how many there were.
 pub fn consume_events(listener: &iceoryx2::port::listener::Listener<ipc::Service>) -> u64 {
     listener.try_wait(|_| {}).unwrap_or(0)

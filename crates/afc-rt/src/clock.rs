@@ -52,6 +52,79 @@ pub fn wait_readable_until(fd: i32, deadline_ns: u64) -> Readable {
     }
 }
 
+/// A periodic CLOCK_MONOTONIC timer (a timerfd) armed once: it expires at `first_ns`,
+/// `first_ns + period_ns`, ... and the kernel re-arms it at each expiry, in the timer interrupt.
+///
+/// A deadline taken from it costs no timer per wait. A `ppoll` timeout arms a kernel timer at each
+/// call and cancels it when the event comes first; when that timer is the CPU's next one, both
+/// reprogram the CPU's timer hardware, and on a virtual machine (TSC-deadline writes trap to the
+/// hypervisor) that is a VM exit each, on the round trip's path (about 20 us per round trip on the
+/// development VM, see BENCHMARKS.md).
+#[derive(Debug)]
+pub struct PeriodicTimer {
+    fd: i32,
+}
+
+impl PeriodicTimer {
+    /// A timer whose first expiry is at `first_ns` (CLOCK_MONOTONIC) and then every `period_ns`.
+    pub fn new(first_ns: u64, period_ns: u64) -> std::io::Result<Self> {
+        let ts = |ns: u64| libc::timespec {
+            tv_sec: (ns / 1_000_000_000) as libc::time_t,
+            tv_nsec: (ns % 1_000_000_000) as _,
+        };
+        // SAFETY: no pointers; the flags are valid for timerfd_create.
+        let fd = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let timer = Self { fd };
+        let spec = libc::itimerspec { it_interval: ts(period_ns.max(1)), it_value: ts(first_ns.max(1)) };
+        // SAFETY: `fd` is the timerfd just created; `spec` is a valid itimerspec and a null old
+        // value is allowed.
+        if unsafe { libc::timerfd_settime(fd, libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut()) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(timer)
+    }
+
+    /// Consumes the expiries so far (one non-blocking read); how many there were.
+    pub fn clear(&self) -> u64 {
+        let mut n = 0u64;
+        // SAFETY: reads 8 bytes into a valid u64 from the timer's own open descriptor.
+        let r = unsafe { libc::read(self.fd, (&raw mut n).cast(), 8) };
+        if r == 8 { n } else { 0 }
+    }
+}
+
+impl Drop for PeriodicTimer {
+    fn drop(&mut self) {
+        // SAFETY: the descriptor this value owns, closed once.
+        unsafe { libc::close(self.fd) };
+    }
+}
+
+/// What [`wait_readable_or_expiry`] saw: either or both may be set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Ready {
+    /// The descriptor can be read.
+    pub readable: bool,
+    /// The timer has expired (and is not yet cleared).
+    pub expired: bool,
+}
+
+/// Blocks until `fd` is readable or `timer` has an expiry not yet cleared, with no timeout of
+/// its own (so no kernel timer is armed or cancelled by the wait); `None` if a signal came first.
+pub fn wait_readable_or_expiry(fd: i32, timer: &PeriodicTimer) -> Option<Ready> {
+    let mut p = [
+        libc::pollfd { fd, events: libc::POLLIN, revents: 0 },
+        libc::pollfd { fd: timer.fd, events: libc::POLLIN, revents: 0 },
+    ];
+    // SAFETY: two valid pollfds (nfds = 2); a null timeout blocks and a null mask keeps the mask.
+    let n = unsafe { libc::ppoll(p.as_mut_ptr(), 2, core::ptr::null(), core::ptr::null()) };
+    // As in `wait_readable_until`, an error or hang-up counts as readable.
+    (n > 0).then_some(Ready { readable: p[0].revents != 0, expired: p[1].revents != 0 })
+}
+
 /// CPU time (user + system) the calling thread has used, in ns (getrusage RUSAGE_THREAD).
 pub fn thread_cpu_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
@@ -126,6 +199,36 @@ mod tests {
         }
         std::hint::black_box(x);
         assert!(thread_cpu_ns() > t, "CPU time does not advance");
+        // SAFETY: closing the two descriptors pipe(2) opened, once each.
+        unsafe {
+            libc::close(r);
+            libc::close(w);
+        }
+    }
+
+    #[test]
+    fn a_periodic_timer_wakes_a_silent_wait_and_is_cleared_once_per_expiry() {
+        let mut fds = [0; 2];
+        // SAFETY: a valid array of two ints for pipe(2) to fill.
+        assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+        let (r, w) = (fds[0], fds[1]);
+        let first = now_ns() + 2_000_000;
+        let t = PeriodicTimer::new(first, 3_000_000).unwrap();
+        // Nothing to read: the timer ends the wait, never before its expiry.
+        let ready = wait_readable_or_expiry(r, &t).unwrap();
+        assert!(now_ns() >= first, "woke before the expiry");
+        assert_eq!(ready, Ready { readable: false, expired: true });
+        assert_eq!(t.clear(), 1);
+        assert_eq!(t.clear(), 0, "an expiry is consumed once");
+        // A readable descriptor returns at once, the timer not yet expired again.
+        // SAFETY: writes one byte from a valid buffer to the pipe's open write end.
+        assert_eq!(unsafe { libc::write(w, [1u8].as_ptr().cast(), 1) }, 1);
+        let ready = wait_readable_or_expiry(r, &t).unwrap();
+        assert!(ready.readable);
+        // The next expiry is one period after the first, re-armed by the kernel.
+        while !wait_readable_or_expiry(-1, &t).unwrap().expired {}
+        assert!(now_ns() >= first + 3_000_000);
+        assert_eq!(t.clear(), 1);
         // SAFETY: closing the two descriptors pipe(2) opened, once each.
         unsafe {
             libc::close(r);

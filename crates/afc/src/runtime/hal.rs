@@ -20,7 +20,7 @@ use afc_ipc::iceoryx2::port::update_connections::UpdateConnections as _;
 use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
 use afc_ipc::{CommandSample, HalStatus, PROTOCOL_VERSION, ServiceSettings, StateSample, command_flags, hal_flags};
 use afc_report::{CanReport, HalReport};
-use afc_rt::clock::{LoopClock, now_ns};
+use afc_rt::clock::{LoopClock, PeriodicTimer, now_ns};
 use afc_rt::latency::Latency;
 use afc_rt::{alloc_count, signals};
 use afc_sim::{SummaryBuilder, summary_builder_for};
@@ -390,6 +390,9 @@ struct Loop<H: LoopBackend> {
     timing: Timing,
     summary: SummaryBuilder,
     clock: LoopClock,
+    /// Expires at each cycle's deadline (`due + deadline`), armed once; `None` in lockstep, whose
+    /// deadline is relative to each publish.
+    deadline_timer: Option<PeriodicTimer>,
     /// How long the HAL spins for the command before it blocks (`ipc.hal_spin`).
     spin_ns: u64,
     base_flags: u32,
@@ -483,6 +486,11 @@ impl<H: LoopBackend> Loop<H> {
     /// One pipeline cycle: read, publish, wait for the command, act, publish the status.
     fn cycle(&mut self, k: u64, wake: u64, node_flags: u32) -> Flow {
         self.pipeline_ticks += 1;
+        // The earlier cycles' deadline expiries, consumed before the state goes out (off the
+        // round trip's path): what is left pending is this cycle's.
+        if let Some(t) = &self.deadline_timer {
+            t.clear();
+        }
         if node_flags & hal_flags::LOGGER_DEAD != 0 {
             self.logger_dead += 1;
         }
@@ -651,6 +659,16 @@ impl<H: LoopBackend> Loop<H> {
                 // consume the events, look once more, then block again.
                 afc_ipc::consume_events(&self.ports.command_events);
                 woken = false;
+            } else if let Some(t) = &self.deadline_timer {
+                // The deadline from the periodic timer: the wait arms no timer of its own.
+                if let Some(r) = afc_ipc::wait_event_or_expiry(&self.ports.command_events, t) {
+                    woken = r.readable;
+                    if r.expired {
+                        // This cycle's deadline (the clock above ends the wait), or a stale
+                        // expiry of a cycle that started after its own deadline.
+                        t.clear();
+                    }
+                }
             } else {
                 woken = afc_ipc::wait_event_until(&self.ports.command_events, deadline);
             }
@@ -752,13 +770,23 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
         eprintln!("afc hal: warning: {w}");
     }
     let policy = plan.policy(cfg, hal.may_skip());
+    let clock = LoopClock::starting_in(plan.period_ns, 2_000_000);
+    let deadline_timer = if plan.lockstep {
+        None
+    } else {
+        Some(
+            PeriodicTimer::new(clock.due_ns(0) + plan.deadline_ns, plan.period_ns)
+                .context("arming the HAL's deadline timer (timerfd)")?,
+        )
+    };
     let mut lp = Loop {
         policy,
         ports,
         plan,
         timing: Timing::new(),
         summary: summary_builder_for(cfg, plan.cycles),
-        clock: LoopClock::starting_in(plan.period_ns, 2_000_000),
+        clock,
+        deadline_timer,
         spin_ns: (cfg.runtime.hal_spin * 1e9) as u64,
         base_flags: H::FLAGS | if plan.lockstep { hal_flags::LOCKSTEP } else { 0 },
         pid: std::process::id(),
