@@ -128,9 +128,10 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
             // trip pays both wake-ups.
             clock.wait(i);
         }
-        let t0 = now_ns();
         publ.send_copy(StateSample { seq: i, ..StateSample::default() }).unwrap();
         let _ = notifier.notify();
+        // From the notification sent to the answer received: the HAL's round trip the same.
+        let t0 = now_ns();
         'wait: loop {
             while let Ok(Some(c)) = sub.receive() {
                 if c.seq == i {
