@@ -1048,12 +1048,12 @@ pub fn wait_event_until(listener: &iceoryx2::port::listener::Listener<ipc::Servi
     afc_rt::clock::wait_readable_until(fd, deadline_ns) == afc_rt::clock::Readable::Yes
 }
 
-/// Blocks until `listener` has an event or `timer` an expiry not yet cleared (see
+/// Blocks until `listener` has an event or `timer` has expired (see
 /// [`afc_rt::clock::wait_readable_or_expiry`]: the wait arms no timer of its own); `None` if a
 /// signal came first. Events are left pending, as by [`wait_event_until`].
 pub fn wait_event_or_expiry(
     listener: &iceoryx2::port::listener::Listener<ipc::Service>,
-    timer: &afc_rt::clock::PeriodicTimer,
+    timer: &afc_rt::clock::DeadlineTimer,
 ) -> Option<afc_rt::clock::Ready> {
     // SAFETY: as in `wait_event_until`: the descriptor is used for this one call while `listener`
     // is borrowed; it is neither stored nor closed here.

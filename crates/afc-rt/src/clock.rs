@@ -52,54 +52,57 @@ pub fn wait_readable_until(fd: i32, deadline_ns: u64) -> Readable {
     }
 }
 
-/// A periodic CLOCK_MONOTONIC timer (a timerfd) armed once: it expires at `first_ns`,
-/// `first_ns + period_ns`, ... and the kernel re-arms it at each expiry, in the timer interrupt.
+/// A one-shot CLOCK_MONOTONIC timer (a timerfd), set to an absolute time ahead of the wait it
+/// ends, so that the wait itself needs no timeout.
 ///
-/// A deadline taken from it costs no timer per wait. A `ppoll` timeout arms a kernel timer at each
-/// call and cancels it when the event comes first; when that timer is the CPU's next one, both
-/// reprogram the CPU's timer hardware, and on a virtual machine (TSC-deadline writes trap to the
-/// hypervisor) that is a VM exit each, on the round trip's path (about 20 us per round trip on the
-/// development VM, see BENCHMARKS.md).
+/// A `ppoll` timeout arms a kernel timer at each call and cancels it when the event comes first;
+/// when that timer is the CPU's next one, both reprogram the CPU's timer hardware, and on a virtual
+/// machine (TSC-deadline writes trap to the hypervisor) that is a VM exit each, on the round trip's
+/// path (about 15 us per round trip on the development VM, see BENCHMARKS.md). Setting this timer
+/// costs the same, but at a time of the caller's choosing: after a cycle rather than inside it.
 #[derive(Debug)]
-pub struct PeriodicTimer {
-    fd: i32,
+pub struct DeadlineTimer {
+    fd: std::os::fd::OwnedFd,
 }
 
-impl PeriodicTimer {
-    /// A timer whose first expiry is at `first_ns` (CLOCK_MONOTONIC) and then every `period_ns`.
-    pub fn new(first_ns: u64, period_ns: u64) -> std::io::Result<Self> {
-        let ts = |ns: u64| libc::timespec {
-            tv_sec: (ns / 1_000_000_000) as libc::time_t,
-            tv_nsec: (ns % 1_000_000_000) as _,
-        };
+impl DeadlineTimer {
+    /// A timer, not set.
+    pub fn new() -> std::io::Result<Self> {
+        use std::os::fd::FromRawFd as _;
         // SAFETY: no pointers; the flags are valid for timerfd_create.
         let fd = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
         if fd < 0 {
             return Err(std::io::Error::last_os_error());
         }
-        let timer = Self { fd };
-        let spec = libc::itimerspec { it_interval: ts(period_ns.max(1)), it_value: ts(first_ns.max(1)) };
-        // SAFETY: `fd` is the timerfd just created; `spec` is a valid itimerspec and a null old
+        // SAFETY: `fd` was just returned by timerfd_create and is owned by nothing else.
+        Ok(Self { fd: unsafe { std::os::fd::OwnedFd::from_raw_fd(fd) } })
+    }
+
+    /// Sets the timer to expire once at `at_ns` (CLOCK_MONOTONIC; a time already past expires at
+    /// once). Replaces any earlier setting and clears an expiry not yet waited for.
+    pub fn set(&self, at_ns: u64) -> std::io::Result<()> {
+        use std::os::fd::AsRawFd as _;
+        let at = at_ns.max(1);
+        let spec = libc::itimerspec {
+            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+            it_value: libc::timespec {
+                tv_sec: (at / 1_000_000_000) as libc::time_t,
+                tv_nsec: (at % 1_000_000_000) as _,
+            },
+        };
+        // SAFETY: the timer's own open descriptor; `spec` is a valid itimerspec and a null old
         // value is allowed.
-        if unsafe { libc::timerfd_settime(fd, libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut()) } != 0 {
+        if unsafe { libc::timerfd_settime(self.fd.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut()) }
+            != 0
+        {
             return Err(std::io::Error::last_os_error());
         }
-        Ok(timer)
+        Ok(())
     }
 
-    /// Consumes the expiries so far (one non-blocking read); how many there were.
-    pub fn clear(&self) -> u64 {
-        let mut n = 0u64;
-        // SAFETY: reads 8 bytes into a valid u64 from the timer's own open descriptor.
-        let r = unsafe { libc::read(self.fd, (&raw mut n).cast(), 8) };
-        if r == 8 { n } else { 0 }
-    }
-}
-
-impl Drop for PeriodicTimer {
-    fn drop(&mut self) {
-        // SAFETY: the descriptor this value owns, closed once.
-        unsafe { libc::close(self.fd) };
+    fn raw(&self) -> i32 {
+        use std::os::fd::AsRawFd as _;
+        self.fd.as_raw_fd()
     }
 }
 
@@ -108,16 +111,16 @@ impl Drop for PeriodicTimer {
 pub struct Ready {
     /// The descriptor can be read.
     pub readable: bool,
-    /// The timer has expired (and is not yet cleared).
+    /// The timer has expired since it was last set.
     pub expired: bool,
 }
 
-/// Blocks until `fd` is readable or `timer` has an expiry not yet cleared, with no timeout of
-/// its own (so no kernel timer is armed or cancelled by the wait); `None` if a signal came first.
-pub fn wait_readable_or_expiry(fd: i32, timer: &PeriodicTimer) -> Option<Ready> {
+/// Blocks until `fd` is readable or `timer` has expired since it was last set, with no timeout of
+/// its own (so the wait arms and cancels no kernel timer); `None` if a signal came first.
+pub fn wait_readable_or_expiry(fd: i32, timer: &DeadlineTimer) -> Option<Ready> {
     let mut p = [
         libc::pollfd { fd, events: libc::POLLIN, revents: 0 },
-        libc::pollfd { fd: timer.fd, events: libc::POLLIN, revents: 0 },
+        libc::pollfd { fd: timer.raw(), events: libc::POLLIN, revents: 0 },
     ];
     // SAFETY: two valid pollfds (nfds = 2); a null timeout blocks and a null mask keeps the mask.
     let n = unsafe { libc::ppoll(p.as_mut_ptr(), 2, core::ptr::null(), core::ptr::null()) };
@@ -207,28 +210,27 @@ mod tests {
     }
 
     #[test]
-    fn a_periodic_timer_wakes_a_silent_wait_and_is_cleared_once_per_expiry() {
+    fn a_deadline_timer_ends_a_silent_wait_at_its_time_and_a_new_setting_replaces_an_expiry() {
         let mut fds = [0; 2];
         // SAFETY: a valid array of two ints for pipe(2) to fill.
         assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
         let (r, w) = (fds[0], fds[1]);
-        let first = now_ns() + 2_000_000;
-        let t = PeriodicTimer::new(first, 3_000_000).unwrap();
-        // Nothing to read: the timer ends the wait, never before its expiry.
-        let ready = wait_readable_or_expiry(r, &t).unwrap();
-        assert!(now_ns() >= first, "woke before the expiry");
-        assert_eq!(ready, Ready { readable: false, expired: true });
-        assert_eq!(t.clear(), 1);
-        assert_eq!(t.clear(), 0, "an expiry is consumed once");
-        // A readable descriptor returns at once, the timer not yet expired again.
+        let t = DeadlineTimer::new().unwrap();
+        // Nothing to read: the timer ends the wait, never before its time.
+        let at = now_ns() + 2_000_000;
+        t.set(at).unwrap();
+        assert_eq!(wait_readable_or_expiry(r, &t).unwrap(), Ready { readable: false, expired: true });
+        assert!(now_ns() >= at, "woke before the timer's time");
+        // The expiry stays until the timer is set again; setting it far ahead clears it.
+        assert!(wait_readable_or_expiry(r, &t).unwrap().expired);
+        t.set(now_ns() + 60_000_000_000).unwrap();
+        // A readable descriptor ends the wait, the timer not expired.
         // SAFETY: writes one byte from a valid buffer to the pipe's open write end.
         assert_eq!(unsafe { libc::write(w, [1u8].as_ptr().cast(), 1) }, 1);
-        let ready = wait_readable_or_expiry(r, &t).unwrap();
-        assert!(ready.readable);
-        // The next expiry is one period after the first, re-armed by the kernel.
-        while !wait_readable_or_expiry(-1, &t).unwrap().expired {}
-        assert!(now_ns() >= first + 3_000_000);
-        assert_eq!(t.clear(), 1);
+        assert_eq!(wait_readable_or_expiry(r, &t).unwrap(), Ready { readable: true, expired: false });
+        // A time already past expires at once.
+        t.set(1).unwrap();
+        assert!(wait_readable_or_expiry(-1, &t).unwrap().expired);
         // SAFETY: closing the two descriptors pipe(2) opened, once each.
         unsafe {
             libc::close(r);

@@ -144,11 +144,13 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
                 std::hint::spin_loop();
             }
         }
+        // Received: the HAL takes its `t_rx` here too, and consumes its events after the cycle.
+        let t1 = now_ns();
         if blocking {
             afc_ipc::consume_events(&listener);
         }
         if i >= 1000 {
-            lat.record(now_ns() - t0);
+            lat.record(t1 - t0);
         }
     }
     publ.send_copy(StateSample { seq: u64::MAX, ..StateSample::default() }).unwrap();

@@ -20,7 +20,7 @@ use afc_ipc::iceoryx2::port::update_connections::UpdateConnections as _;
 use afc_ipc::iceoryx2::service::port_factory::PortFactory as _;
 use afc_ipc::{CommandSample, HalStatus, PROTOCOL_VERSION, ServiceSettings, StateSample, command_flags, hal_flags};
 use afc_report::{CanReport, HalReport};
-use afc_rt::clock::{LoopClock, PeriodicTimer, now_ns};
+use afc_rt::clock::{DeadlineTimer, LoopClock, now_ns};
 use afc_rt::latency::Latency;
 use afc_rt::{alloc_count, signals};
 use afc_sim::{SummaryBuilder, summary_builder_for};
@@ -390,9 +390,10 @@ struct Loop<H: LoopBackend> {
     timing: Timing,
     summary: SummaryBuilder,
     clock: LoopClock,
-    /// Expires at each cycle's deadline (`due + deadline`), armed once; `None` in lockstep, whose
-    /// deadline is relative to each publish.
-    deadline_timer: Option<PeriodicTimer>,
+    /// Ends the wait for the command at the cycle's deadline (`due + deadline`), set after each
+    /// cycle for the next, so that neither the wait nor the way to it arms a timer; `None` in
+    /// lockstep, whose deadline is relative to each publish.
+    deadline_timer: Option<DeadlineTimer>,
     /// How long the HAL spins for the command before it blocks (`ipc.hal_spin`).
     spin_ns: u64,
     base_flags: u32,
@@ -486,11 +487,6 @@ impl<H: LoopBackend> Loop<H> {
     /// One pipeline cycle: read, publish, wait for the command, act, publish the status.
     fn cycle(&mut self, k: u64, wake: u64, node_flags: u32) -> Flow {
         self.pipeline_ticks += 1;
-        // The earlier cycles' deadline expiries, consumed before the state goes out (off the
-        // round trip's path): what is left pending is this cycle's.
-        if let Some(t) = &self.deadline_timer {
-            t.clear();
-        }
         if node_flags & hal_flags::LOGGER_DEAD != 0 {
             self.logger_dead += 1;
         }
@@ -561,6 +557,11 @@ impl<H: LoopBackend> Loop<H> {
         // The notifications of answers taken without blocking, consumed off the round trip's
         // path, so the next blocking wait does not return at once (nor the socket fill up).
         afc_ipc::consume_events(&self.ports.command_events);
+        if let Some(t) = &self.deadline_timer {
+            // The next cycle's deadline, set now, off its path (a wait that finds it stale, after
+            // skipped or floor periods, sets its own).
+            let _ = t.set(self.clock.due_ns(self.tick + 1) + self.plan.deadline_ns);
+        }
         self.index += 1;
         if end { Flow::End } else { Flow::Next }
     }
@@ -660,13 +661,14 @@ impl<H: LoopBackend> Loop<H> {
                 afc_ipc::consume_events(&self.ports.command_events);
                 woken = false;
             } else if let Some(t) = &self.deadline_timer {
-                // The deadline from the periodic timer: the wait arms no timer of its own.
+                // The deadline from the timer set after the last cycle: the wait arms no timer.
                 if let Some(r) = afc_ipc::wait_event_or_expiry(&self.ports.command_events, t) {
                     woken = r.readable;
-                    if r.expired {
-                        // This cycle's deadline (the clock above ends the wait), or a stale
-                        // expiry of a cycle that started after its own deadline.
-                        t.clear();
+                    if r.expired && now_ns() < deadline {
+                        // Set for an earlier period (periods were skipped since): this cycle's.
+                        // It cannot fail for a valid time; if it did, the wait would poll until
+                        // the deadline, which the clock above still ends.
+                        let _ = t.set(deadline);
                     }
                 }
             } else {
@@ -774,10 +776,9 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
     let deadline_timer = if plan.lockstep {
         None
     } else {
-        Some(
-            PeriodicTimer::new(clock.due_ns(0) + plan.deadline_ns, plan.period_ns)
-                .context("arming the HAL's deadline timer (timerfd)")?,
-        )
+        let t = DeadlineTimer::new().context("creating the HAL's deadline timer (timerfd)")?;
+        t.set(clock.due_ns(0) + plan.deadline_ns).context("setting the HAL's deadline timer")?;
+        Some(t)
     };
     let mut lp = Loop {
         policy,
