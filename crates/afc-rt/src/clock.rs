@@ -58,8 +58,9 @@ pub fn wait_readable_until(fd: i32, deadline_ns: u64) -> Readable {
 /// A `ppoll` timeout arms a kernel timer at each call and cancels it when the event comes first;
 /// when that timer is the CPU's next one, both reprogram the CPU's timer hardware, and on a virtual
 /// machine (TSC-deadline writes trap to the hypervisor) that is a VM exit each, on the round trip's
-/// path (about 15 us per round trip on the development VM, see BENCHMARKS.md). Setting this timer
-/// costs the same, but at a time of the caller's choosing: after a cycle rather than inside it.
+/// path (without them the shared-CPU round trip on the development VM is half as long, see
+/// BENCHMARKS.md). Setting this timer costs the same, but at a time of the caller's choosing: after
+/// a cycle rather than inside it.
 #[derive(Debug)]
 pub struct DeadlineTimer {
     fd: std::os::fd::OwnedFd,
