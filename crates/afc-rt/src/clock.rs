@@ -8,10 +8,15 @@ pub fn now_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// `ns` nanoseconds as a timespec.
+fn timespec_of(ns: u64) -> libc::timespec {
+    libc::timespec { tv_sec: (ns / 1_000_000_000) as libc::time_t, tv_nsec: (ns % 1_000_000_000) as _ }
+}
+
 /// Sleeps until CLOCK_MONOTONIC reaches `t_ns` (returns at once if it has). Restarts after
 /// signals, so only the deadline ends it.
 pub fn sleep_until_ns(t_ns: u64) {
-    let ts = libc::timespec { tv_sec: (t_ns / 1_000_000_000) as libc::time_t, tv_nsec: (t_ns % 1_000_000_000) as _ };
+    let ts = timespec_of(t_ns);
     loop {
         // SAFETY: valid pointers; a null remainder is allowed with TIMER_ABSTIME.
         let rc =
@@ -39,7 +44,7 @@ pub enum Readable {
 /// millisecond, a deadline 50 us ahead is a 50 us wait. No allocation; one system call.
 pub fn wait_readable_until(fd: i32, deadline_ns: u64) -> Readable {
     let left = deadline_ns.saturating_sub(now_ns());
-    let ts = libc::timespec { tv_sec: (left / 1_000_000_000) as libc::time_t, tv_nsec: (left % 1_000_000_000) as _ };
+    let ts = timespec_of(left);
     let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     // SAFETY: one valid pollfd (nfds = 1) and a valid timespec on the stack; a null signal mask
     // leaves the mask unchanged. An invalid `fd` is reported in `revents` (POLLNVAL), not UB.
@@ -83,14 +88,7 @@ impl DeadlineTimer {
     /// once). Replaces any earlier setting and clears an expiry not yet waited for.
     pub fn set(&self, at_ns: u64) -> std::io::Result<()> {
         use std::os::fd::AsRawFd as _;
-        let at = at_ns.max(1);
-        let spec = libc::itimerspec {
-            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
-            it_value: libc::timespec {
-                tv_sec: (at / 1_000_000_000) as libc::time_t,
-                tv_nsec: (at % 1_000_000_000) as _,
-            },
-        };
+        let spec = libc::itimerspec { it_interval: timespec_of(0), it_value: timespec_of(at_ns.max(1)) };
         // SAFETY: the timer's own open descriptor; `spec` is a valid itimerspec and a null old
         // value is allowed.
         if unsafe { libc::timerfd_settime(self.fd.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut()) }

@@ -4,9 +4,9 @@
 
 use std::time::{Duration, Instant};
 
-use super::CanHal;
 use super::errors::{BootError, absent, io_err};
 use super::plan::{KEEP_BITS, PDO_OFF, Rule, Step, Supervision};
+use super::{CanHal, NMT_OPERATIONAL};
 use crate::bus::Received;
 use crate::drive::QuickStopEnd;
 use crate::eds::Identity;
@@ -496,11 +496,13 @@ impl CanHal {
         let (id, f) = nmt(Nmt::Start, node);
         self.bus.send(id, &f).map_err(io_err)?;
         if self.drive_heartbeat {
-            if !self.await_heartbeat(0x05, self.s.can.boot_timeout)? {
+            if !self.await_heartbeat(NMT_OPERATIONAL, self.s.can.boot_timeout)? {
                 return Err(BootError::NotOperational { node });
             }
             self.last_drive_hb = Some(Instant::now());
-        } else if self.supervision == Supervision::NodeGuarding && !self.await_guard(0x05, self.s.can.boot_timeout)? {
+        } else if self.supervision == Supervision::NodeGuarding
+            && !self.await_guard(NMT_OPERATIONAL, self.s.can.boot_timeout)?
+        {
             return Err(BootError::NotOperational { node });
         }
         self.booted = true;

@@ -6,7 +6,7 @@ use std::time::Instant;
 use afc_hal::{MAX_STATE, Measurement};
 
 use super::attribute::{Clock, EchoOf, Resync, Stamp, Verdict};
-use super::{CanHal, MasterFault, take};
+use super::{CanHal, MasterFault, NMT_OPERATIONAL, take};
 use crate::bus::Origin;
 use crate::bus::Received;
 use crate::{DriveState, Emcy, NmtState, Tpdo1, Tpdo2, cob, decode_heartbeat};
@@ -111,7 +111,7 @@ impl CanHal {
                     }
                 } else if id == cob::HEARTBEAT + n && self.guarding && len == 1 {
                     self.guard_answer(d[0]);
-                    if self.booted && d[0] & 0x7F != 0x05 {
+                    if self.booted && d[0] & 0x7F != NMT_OPERATIONAL {
                         self.note_fault(MasterFault::Heartbeat { last_state: d[0] & 0x7F });
                     }
                 } else if id == cob::HEARTBEAT + n {

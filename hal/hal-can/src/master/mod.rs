@@ -52,6 +52,9 @@ use crate::bus::{Bus, Received};
 use crate::settings::{CanSettings, DriveFactors, Units};
 use crate::{DriveState, Rpdo1, cob};
 
+/// NMT state "operational" in a heartbeat or guarding answer (CiA 301).
+const NMT_OPERATIONAL: u8 = 0x05;
+
 pub use errors::{BootError, CanError, abort_text};
 
 /// Everything the master needs: the validated `[can]` settings and what the HAL process adds.
@@ -553,7 +556,7 @@ impl CanHal {
         }
         let now = Instant::now();
         if now >= self.next_beat {
-            self.send(cob::HEARTBEAT + self.s.can.master_node as u32, &[0x05]);
+            self.send(cob::HEARTBEAT + self.s.can.master_node as u32, &[NMT_OPERATIONAL]);
             self.counters.heartbeats_sent += 1;
             self.next_beat = now + Duration::from_millis(self.s.can.heartbeat_ms as u64);
         }

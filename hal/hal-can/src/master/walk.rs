@@ -7,11 +7,9 @@ use std::time::Instant;
 
 use super::errors::BootError;
 use super::plan::Supervision;
-use super::{CanHal, MasterFault};
+use super::{CanHal, MasterFault, NMT_OPERATIONAL};
 use crate::DriveState;
 
-/// NMT state "operational" in a heartbeat or guarding answer (CiA 301).
-const NMT_OPERATIONAL: u8 = 0x05;
 const REMOTE: u16 = 1 << 9;
 
 impl CanHal {
