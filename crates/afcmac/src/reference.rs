@@ -156,6 +156,9 @@ pub struct ReferenceModel {
     /// Live changes of the signal: from sample `.0` on, the signal is `.1` (ordered by sample;
     /// capacity reserved before the loop by [`ReferenceModel::reserve_changes`]).
     changes: Vec<(u64, Signal)>,
+    /// [`ReferenceModel::derivatives`] at the current sample, computed ahead by
+    /// [`ReferenceModel::prepare`]; every change of the state, the sample or the signal clears it.
+    prepared: Option<[f64; MAX_ORDER + 1]>,
 }
 
 impl ReferenceModel {
@@ -203,7 +206,21 @@ impl ReferenceModel {
         a[..n].copy_from_slice(coefficients);
         let mut x0 = [0.0; MAX_ORDER];
         x0[..n].copy_from_slice(initial);
-        Ok(ReferenceModel { n, a, gain, ad, bd, x0, x: x0, signal, period, k: 0, k0: 0, changes: Vec::new() })
+        Ok(ReferenceModel {
+            n,
+            a,
+            gain,
+            ad,
+            bd,
+            x0,
+            x: x0,
+            signal,
+            period,
+            k: 0,
+            k0: 0,
+            changes: Vec::new(),
+            prepared: None,
+        })
     }
 
     pub fn order(&self) -> usize {
@@ -254,6 +271,7 @@ impl ReferenceModel {
             return false;
         }
         self.changes.push((k, signal));
+        self.prepared = None;
         if self.k > k {
             // The state past k was advanced with the old signal: recompute it on the next seek.
             self.x = self.x0;
@@ -262,8 +280,24 @@ impl ReferenceModel {
         true
     }
 
-    /// `[yd, yd', ..., yd^(n)]` at the current sample (entries past `n` are zero).
+    /// `[yd, yd', ..., yd^(n)]` at the current sample (entries past `n` are zero): the values
+    /// [`ReferenceModel::prepare`] computed ahead if it was called for this sample, the same
+    /// values bit for bit.
     pub fn derivatives(&self) -> [f64; MAX_ORDER + 1] {
+        self.prepared.unwrap_or_else(|| self.compute_derivatives())
+    }
+
+    /// Moves to sample `k` and computes its [`ReferenceModel::derivatives`] now: for a loop that
+    /// does the part of the next step that does not depend on the measurement while it waits for
+    /// it. A later change of the signal, a restart or a seek elsewhere discards the result.
+    pub fn prepare(&mut self, k: u64) {
+        self.seek(k);
+        if self.prepared.is_none() {
+            self.prepared = Some(self.compute_derivatives());
+        }
+    }
+
+    fn compute_derivatives(&self) -> [f64; MAX_ORDER + 1] {
         let n = self.n;
         let mut out = [0.0; MAX_ORDER + 1];
         out[..n].copy_from_slice(&self.x[..n]);
@@ -289,6 +323,7 @@ impl ReferenceModel {
         }
         self.x = next;
         self.k += 1;
+        self.prepared = None;
     }
 
     /// Restarts the model at sample `k` from `state` (`[yd, ..., yd^(n-1)]`): for a bumpless
@@ -304,6 +339,7 @@ impl ReferenceModel {
         self.x0 = self.x;
         self.k = k;
         self.k0 = k;
+        self.prepared = None;
         true
     }
 
@@ -314,6 +350,7 @@ impl ReferenceModel {
         if k < self.k {
             self.x = self.x0;
             self.k = self.k0;
+            self.prepared = None;
         }
         while self.k < k {
             self.advance();
@@ -397,6 +434,44 @@ mod tests {
         assert!(a.change_signal(2000, s.clone()));
         assert!(!a.change_signal(2500, s));
         assert_eq!(a.changes().len(), 2);
+    }
+
+    #[test]
+    fn derivatives_prepared_ahead_are_those_of_their_sample() {
+        let s = Signal::Square { period: 2.0, low: 0.0, high: 1.0, duty: 0.5 };
+        let mut a = ReferenceModel::new(&[16.0, 8.0], 16.0, &[0.0, 0.0], s, 0.001).unwrap();
+        let mut b = a.clone();
+        a.reserve_changes(1);
+        b.reserve_changes(1);
+        let bits = |d: [f64; MAX_ORDER + 1]| d.map(f64::to_bits);
+        // A loop that prepares the next sample while it waits, across the square wave's switch
+        // at sample 1000, against one that never prepares.
+        for k in 0..1600 {
+            a.seek(k);
+            b.seek(k);
+            assert_eq!(bits(a.derivatives()), bits(b.derivatives()), "sample {k}");
+            a.prepare(k + 1);
+        }
+        // A change at the prepared sample: the input of that sample changes, so what was
+        // prepared is discarded.
+        let before = a.derivatives();
+        let sine = Signal::Sine { amplitude: 2.0, frequency: 0.5, phase: 0.3, offset: 1.0 };
+        assert!(a.change_signal(1600, sine.clone()));
+        assert!(b.change_signal(1600, sine));
+        b.seek(1600);
+        assert_ne!(bits(a.derivatives()), bits(before));
+        assert_eq!(bits(a.derivatives()), bits(b.derivatives()));
+        // A restart at the prepared sample (a bumpless start) discards it too.
+        a.prepare(1601);
+        b.seek(1601);
+        assert!(a.restart_at(1601, &[0.25, -0.5]));
+        assert!(b.restart_at(1601, &[0.25, -0.5]));
+        assert_eq!(bits(a.derivatives()), bits(b.derivatives()));
+        // Seeking back from a prepared sample recomputes from the initial state.
+        a.prepare(1700);
+        a.seek(1650);
+        b.seek(1650);
+        assert_eq!(bits(a.derivatives()), bits(b.derivatives()));
     }
 
     #[test]

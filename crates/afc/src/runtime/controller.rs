@@ -326,7 +326,6 @@ impl Stepper {
         self.first_seq.get_or_insert(k);
         let mut cmd = self.law.step(k, &s.x);
         let compute_ns = now_ns() - t0;
-        self.compute.record(compute_ns);
         cmd.index = self.index;
         cmd.session = self.session;
         cmd.compute_ns = compute_ns;
@@ -466,9 +465,12 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
         let cmd = stepper.answer(&s, t_rx, &tuner.mailbox);
         let _ = ports.command.send_copy(cmd);
         let _ = ports.notifier.notify();
-        // The state events of samples taken without blocking, consumed once the answer is out.
+        // Off the round trip, once the answer is out: the compute time's record, the state
+        // events of samples taken without blocking, and the next cycle's reference.
+        stepper.compute.record(cmd.compute_ns);
         afc_ipc::consume_events(&ports.listener);
         snapshots.store(s.seq, &stepper.law.ctrl);
+        stepper.law.prepare(s.seq + 1);
     }
     alloc_count::leave();
     let (loop_cpu_s, loop_wall_s) = if wall0 == 0 {

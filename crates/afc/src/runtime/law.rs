@@ -72,6 +72,14 @@ impl Law {
         Ok(())
     }
 
+    /// Does the part of cycle `k`'s step that does not depend on its measurement (the reference
+    /// model's sample), ahead of it: for a loop that has answered cycle `k - 1` and waits. The
+    /// step then computes the same command, bit for bit, as without it (replay never calls it);
+    /// a change applied at `k` or a restart of the reference discards what was prepared.
+    pub fn prepare(&mut self, k: u64) {
+        self.reference.prepare(k);
+    }
+
     /// The command answering the state `x` of cycle `k` (timing, index and session left 0):
     /// a gap in the cycles (a stall, a restart) resets the s2 estimator; with bumpless
     /// engagement the first sample restarts the reference at the measured state and the
