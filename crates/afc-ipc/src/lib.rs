@@ -875,7 +875,12 @@ impl Default for ServiceSettings {
 /// The services of a deployment.
 pub struct Services {
     pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
+    /// The commands, for the HAL alone.
     pub command: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
+    /// The same commands for the logger (`afc/D/command_log`), sent by the controller once the HAL
+    /// has its own: a second subscriber of `command` would make each send on the round trip's path
+    /// a second delivery, into a queue and samples that the logger reads from another CPU.
+    pub command_log: ps_factory::PortFactory<ipc::Service, CommandSample, ()>,
     pub status: ps_factory::PortFactory<ipc::Service, HalStatus, ()>,
     /// A controller's start record (controller to logger).
     pub controller_start: ps_factory::PortFactory<ipc::Service, ControllerStart, ()>,
@@ -952,6 +957,7 @@ pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSett
     Ok(Services {
         state: pubsub(node, deployment, "state", s)?,
         command: pubsub(node, deployment, "command", s)?,
+        command_log: pubsub(node, deployment, "command_log", s)?,
         status: pubsub(node, deployment, "hal_status", s)?,
         controller_start: pubsub(node, deployment, "controller_start", s)?,
         param_change: pubsub(node, deployment, "param_change", s)?,
@@ -1277,6 +1283,31 @@ mod tests {
             assert!(remove_deployment_domain(d).unwrap());
             assert_eq!(shm_files(d), Vec::<String>::new());
         }
+    }
+
+    #[test]
+    fn a_one_sample_subscriber_holds_the_newest_and_the_command_log_is_apart() {
+        // The controller's state subscriber holds one sample and takes it with one receive: the
+        // publisher's safe overflow must replace an unread sample with its successor. And the
+        // logger's copy of the commands is its own service: a command on it reaches no HAL.
+        let d = format!("ipc-test-newest-{}", std::process::id());
+        let n = node(&d, "test").unwrap();
+        let s = open_services(&n, &d, ServiceSettings { max_buffer: 8 }).unwrap();
+        let hal = s.state.publisher_builder().create().unwrap();
+        let ctrl = s.state.subscriber_builder().buffer_size(1).create().unwrap();
+        for seq in 10..13 {
+            hal.send_copy(StateSample { seq, ..Default::default() }).unwrap();
+        }
+        assert_eq!(ctrl.receive().unwrap().map(|x| x.seq), Some(12));
+        assert!(ctrl.receive().unwrap().is_none());
+        let log = s.command_log.publisher_builder().create().unwrap();
+        let hal_cmd = s.command.subscriber_builder().create().unwrap();
+        let logger = s.command_log.subscriber_builder().create().unwrap();
+        assert_eq!(log.send_copy(CommandSample { seq: 5, ..Default::default() }).unwrap(), 1);
+        assert!(hal_cmd.receive().unwrap().is_none());
+        assert_eq!(logger.receive().unwrap().map(|x| x.seq), Some(5));
+        drop((hal, ctrl, log, hal_cmd, logger, s, n));
+        assert!(remove_deployment_domain(&d).unwrap());
     }
 
     #[test]

@@ -12,7 +12,12 @@
 //!    process used per cycle (from /proc, the same way for every binary).
 //! 3. With `AFC_BENCH_BASELINE=/path/to/an/older/afc`, the same placements run with that binary too
 //!    (its own defaults), so a change is judged against its baseline in the same run.
-//! 4. Lockstep throughput through the three processes against the in-process simulator.
+//! 4. On one shared CPU, alternating pairs: a bare blocking ping-pong of `AFC_BENCH_PAIR_SECONDS`
+//!    (default 10) at 1 kHz, then the pipeline for as long, `AFC_BENCH_PAIRS` times (default 6).
+//!    This VM's round trips drift by a third and more within minutes, so a single pair of runs
+//!    puts the ratio anywhere in that range; each pair sees the same minute of the machine, and
+//!    the median of the pairs' ratios is the figure.
+//! 5. Lockstep throughput through the three processes against the in-process simulator.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -91,8 +96,8 @@ fn period_us() -> u64 {
     std::env::var("AFC_BENCH_PERIOD_US").ok().and_then(|s| s.parse().ok()).unwrap_or(1000)
 }
 
-/// The ping side: `N` round trips, polling or blocking for each answer.
-fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
+/// The ping side: `n` round trips (after 1000 not counted), polling or blocking for each answer.
+fn ping(deployment: &str, blocking: bool, cpus: (usize, usize), n: u64) -> Stats {
     let exe = std::env::current_exe().unwrap();
     let mut child = Command::new(exe)
         .env("AFC_BENCH_PONG", if blocking { "event" } else { "poll" })
@@ -122,7 +127,7 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize)) -> Stats {
     }
     let mut lat = Latency::new("rtt");
     let clock = afc_rt::clock::LoopClock::starting_in(period_us() * 1000, 1_000_000);
-    for i in 0..N + 1000 {
+    for i in 0..n + 1000 {
         if blocking {
             // Paced like the loop: the pong is asleep when the next state comes, so every round
             // trip pays both wake-ups.
@@ -299,6 +304,45 @@ fn sim_rate() -> f64 {
     cfg.run.steps as f64 / t.elapsed().as_secs_f64()
 }
 
+/// Section 4: alternating pairs of a bare blocking ping-pong and the pipeline on one CPU.
+fn shared_pairs(me: &Path, last: usize) {
+    let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|s| s.parse::<f64>().ok()).unwrap_or(d);
+    let pairs = env("AFC_BENCH_PAIRS", 6.0) as usize;
+    let seconds = env("AFC_BENCH_PAIR_SECONDS", 10.0);
+    if pairs == 0 {
+        return;
+    }
+    let shared = &placements(last)[2];
+    println!();
+    println!("One CPU, alternating pairs of {seconds} s each ({}):", shared.0);
+    println!();
+    println!("| pair | bare round trip p50 (us) | pipeline round trip p50 (us) | ratio | pipeline misses |");
+    println!("|---:|---:|---:|---:|---:|");
+    let mut ratios = Vec::new();
+    for i in 0..pairs {
+        let bare =
+            ping(&format!("bench-pp-pair-{}-{i}", std::process::id()), true, (last, last), (seconds * 1000.0) as u64);
+        let f = realtime(me, &format!("pair{i}"), &shared.1, seconds);
+        if f.round_trip.count == 0 || bare.count == 0 {
+            println!("| {} | {:.2} | no answer in time | - | {} |", i + 1, bare.p50_us, f.misses);
+            continue;
+        }
+        let r = f.round_trip.p50_us / bare.p50_us;
+        ratios.push(r);
+        println!("| {} | {:.2} | {:.2} | {r:.2} | {} |", i + 1, bare.p50_us, f.round_trip.p50_us, f.misses);
+    }
+    ratios.sort_by(f64::total_cmp);
+    match ratios.len() {
+        0 => println!("no pair had a round trip to compare"),
+        n => println!(
+            "pairs' ratio of round trip p50 to the bare ping-pong's: median {:.2}, range {:.2}-{:.2} ({n} of {pairs} pairs)",
+            if n % 2 == 1 { ratios[n / 2] } else { 0.5 * (ratios[n / 2 - 1] + ratios[n / 2]) },
+            ratios[0],
+            ratios[n - 1]
+        ),
+    }
+}
+
 fn row(name: &str, s: &Stats) {
     println!("| {name} | {} | {:.2} | {:.2} | {:.2} | {:.2} |", s.count, s.p50_us, s.p99_us, s.p999_us, s.max_us);
 }
@@ -329,7 +373,7 @@ fn main() {
     }
     if std::env::var("AFC_BENCH_ONLY_PINGPONG").is_ok() {
         let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
-        let st = ping(&format!("bench-pp-only-{}", std::process::id()), true, (last, last));
+        let st = ping(&format!("bench-pp-only-{}", std::process::id()), true, (last, last), N);
         row("both blocking, one CPU", &st);
         return;
     }
@@ -338,11 +382,11 @@ fn main() {
     let seconds: f64 = std::env::var("AFC_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(20.0);
     println!("| bare iceoryx2 ping-pong, round trip (us) | count | p50 | p99 | p99.9 | max |");
     println!("|---|---:|---:|---:|---:|---:|");
-    let bare_poll = ping(&format!("bench-pp-poll-{pid}"), false, (last, 0));
+    let bare_poll = ping(&format!("bench-pp-poll-{pid}"), false, (last, 0), N);
     row("both polling, CPUs apart", &bare_poll);
-    let bare_block = ping(&format!("bench-pp-block-{pid}"), true, (last, 0));
+    let bare_block = ping(&format!("bench-pp-block-{pid}"), true, (last, 0), N);
     row("both blocking, CPUs apart", &bare_block);
-    let bare_shared = ping(&format!("bench-pp-shared-{pid}"), true, (last, last));
+    let bare_shared = ping(&format!("bench-pp-shared-{pid}"), true, (last, last), N);
     row("both blocking, one CPU", &bare_shared);
 
     let me = PathBuf::from(env!("CARGO_BIN_EXE_afc"));
@@ -402,6 +446,7 @@ fn main() {
         }
         println!();
     }
+    shared_pairs(&me, last);
     let (_, lock_rate) = lockstep(60_000);
     let sim = sim_rate();
     println!();

@@ -190,6 +190,8 @@ type Ipc = afc_ipc::iceoryx2::service::ipc::Service;
 struct Ports {
     state: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>,
     command: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
+    /// The same commands for the logger, sent after the HAL's.
+    command_log: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
     /// The start record, for the logger (and replay).
     start: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, afc_ipc::ControllerStart, ()>,
     listener: afc_ipc::iceoryx2::port::listener::Listener<Ipc>,
@@ -205,8 +207,11 @@ impl Ports {
         let node = afc_ipc::node(&rt.deployment, "controller")?;
         let services = afc_ipc::open_services(&node, &rt.deployment, ServiceSettings { max_buffer: rt.logger_buffer })?;
         Ok(Ports {
-            state: services.state.subscriber_builder().buffer_size(16).create().context("state subscriber")?,
+            // One sample: the HAL's publisher (safe overflow) replaces one not yet taken with
+            // its successor, so the one waiting is always the newest.
+            state: services.state.subscriber_builder().buffer_size(1).create().context("state subscriber")?,
             command: services.command.publisher_builder().create().context("command publisher")?,
+            command_log: services.command_log.publisher_builder().create().context("command log publisher")?,
             start: services.controller_start.publisher_builder().create().context("start record publisher")?,
             listener: services.state_event.listener_builder().create().context("state listener")?,
             notifier: services.command_event.notifier_builder().create().context("command notifier")?,
@@ -215,13 +220,9 @@ impl Ports {
         })
     }
 
-    /// The newest state sample waiting, discarding older ones.
+    /// The newest state sample waiting (older ones were replaced by it): one receive.
     fn newest(&self) -> Option<StateSample> {
-        let mut last = None;
-        while let Ok(Some(s)) = self.state.receive() {
-            last = Some(*s);
-        }
-        last
+        self.state.receive().ok().flatten().map(|s| *s)
     }
 }
 
@@ -455,6 +456,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
             publish_start(&ports, &cfg_text, &stepper.law, snapshots.restored, if kept { loaded.len() } else { 0 });
             // Connect to the subscribers now (it allocates), not inside the first send.
             let _ = ports.command.update_connections();
+            let _ = ports.command_log.update_connections();
             let _ = ports.notifier.update_connections();
             (cpu0, wall0) = (afc_rt::clock::thread_cpu_ns(), now_ns());
             alloc_count::enter();
@@ -465,8 +467,9 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
         let cmd = stepper.answer(&s, t_rx, &tuner.mailbox);
         let _ = ports.command.send_copy(cmd);
         let _ = ports.notifier.notify();
-        // Off the round trip, once the answer is out: the compute time's record, the state
-        // events of samples taken without blocking, and the next cycle's reference.
+        // Off the round trip, once the answer is out: the logger's copy, the compute time's
+        // record, the state events of samples taken without blocking, the next cycle's reference.
+        let _ = ports.command_log.send_copy(cmd);
         stepper.compute.record(cmd.compute_ns);
         afc_ipc::consume_events(&ports.listener);
         snapshots.store(s.seq, &stepper.law.ctrl);

@@ -643,11 +643,14 @@ impl<H: LoopBackend> Loop<H> {
         let mut got = None;
         let mut woken = false;
         loop {
-            while let Ok(Some(s)) = self.ports.command.receive() {
+            // Commands come in the order the controller sent them, late answers before this
+            // cycle's: once it is taken the search stops (anything after it waits for the next
+            // cycle's receive).
+            while got.is_none()
+                && let Ok(Some(s)) = self.ports.command.receive()
+            {
                 let s = *s;
-                if let Some(c) = self.take(&s, k) {
-                    got = Some(c);
-                }
+                got = self.take(&s, k);
             }
             let now = now_ns();
             if got.is_some() || now >= deadline || signals::stop_requested() {

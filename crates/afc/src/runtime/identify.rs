@@ -48,6 +48,8 @@ struct Ports {
     state: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>,
     status: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, HalStatus, ()>,
     command: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
+    /// The same commands for the logger, sent after the HAL's.
+    command_log: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
     listener: afc_ipc::iceoryx2::port::listener::Listener<Ipc>,
     notifier: afc_ipc::iceoryx2::port::notifier::Notifier<Ipc>,
     _services: afc_ipc::Services,
@@ -66,6 +68,7 @@ impl Ports {
             state: services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
             status: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
             command: services.command.publisher_builder().create().context("command publisher")?,
+            command_log: services.command_log.publisher_builder().create().context("command log publisher")?,
             listener: services.state_event.listener_builder().create().context("state listener")?,
             notifier: services.command_event.notifier_builder().create().context("command notifier")?,
             _services: services,
@@ -326,6 +329,7 @@ fn serve(cfg: &Config, ports: &Ports, id: &mut Identifier, shared: &Shared) -> (
                 // subscriber too: the HAL's status publisher may have appeared since its last
                 // receive, and the first receive that sees it connects (and allocates).
                 let _ = ports.command.update_connections();
+                let _ = ports.command_log.update_connections();
                 let _ = ports.notifier.update_connections();
                 let _ = ports.status.update_connections();
                 (cpu0, wall0) = (afc_rt::clock::thread_cpu_ns(), now_ns());
@@ -356,6 +360,7 @@ fn serve(cfg: &Config, ports: &Ports, id: &mut Identifier, shared: &Shared) -> (
         let cmd = id.command(k, index, now_ns());
         let _ = ports.command.send_copy(cmd);
         let _ = ports.notifier.notify();
+        let _ = ports.command_log.send_copy(cmd);
         afc_ipc::consume_events(&ports.listener);
         index += 1;
         answered = Some(k);

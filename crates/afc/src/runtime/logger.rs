@@ -426,7 +426,9 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         from_zero: services.state.dynamic_config().number_of_publishers() == 0,
     };
     let mut command = Topic::<CommandSample> {
-        sub: services.command.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
+        // The controller's copy for the log: the HAL's own `command` service gets no second
+        // subscriber on the round trip's path.
+        sub: services.command_log.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
         relay: Some(live.command.publisher_builder().create().context("live command publisher")?),
         channel: 1,
         count: TopicCount::default(),
@@ -435,7 +437,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         seq: |c| c.seq,
         time: |c, _| Some(c.t_mono_ns),
         keeps_time: false,
-        from_zero: services.command.dynamic_config().number_of_publishers() == 0,
+        from_zero: services.command_log.dynamic_config().number_of_publishers() == 0,
     };
     let mut status = Topic::<HalStatus> {
         sub: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
