@@ -127,7 +127,9 @@ pub struct CommandSample {
     /// Commands this controller process has published before this one (a restarted controller
     /// starts again at 0): lets the logger count the commands it missed.
     pub index: u64,
-    /// Time spent in the control step (reference and AFCMAC), ns.
+    /// Time spent in the control step, ns: the AFCMAC and what of the reference was not prepared
+    /// while the controller waited (since 6149a44 the reference's step is normally prepared
+    /// ahead, so this is mostly the AFCMAC's part).
     pub compute_ns: u64,
     /// CLOCK_MONOTONIC when the controller received the state sample, ns.
     pub t_rx_mono_ns: u64,
@@ -872,6 +874,10 @@ impl Default for ServiceSettings {
     }
 }
 
+/// The largest subscriber buffer of `afc/D/command`, which only the HAL subscribes to (the logger
+/// takes `command_log`): the HAL's own buffer of late answers.
+pub const COMMAND_BUFFER: usize = 16;
+
 /// The services of a deployment.
 pub struct Services {
     pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
@@ -956,7 +962,9 @@ fn event(
 pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSettings) -> Result<Services, IpcError> {
     Ok(Services {
         state: pubsub(node, deployment, "state", s)?,
-        command: pubsub(node, deployment, "command", s)?,
+        // The HAL's alone: sized for its buffer, not the logger's (each publisher's segment holds
+        // room for every subscriber's buffer).
+        command: pubsub(node, deployment, "command", ServiceSettings { max_buffer: COMMAND_BUFFER })?,
         command_log: pubsub(node, deployment, "command_log", s)?,
         status: pubsub(node, deployment, "hal_status", s)?,
         controller_start: pubsub(node, deployment, "controller_start", s)?,

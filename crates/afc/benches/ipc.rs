@@ -119,7 +119,7 @@ fn ping(deployment: &str, blocking: bool, cpus: (usize, usize), n: u64) -> Stats
     let _extra = std::env::var("AFC_BENCH_EXTRA_SUB").is_ok_and(|v| v == "1").then(|| {
         (
             s.state.subscriber_builder().buffer_size(64).create().unwrap(),
-            s.command.subscriber_builder().buffer_size(64).create().unwrap(),
+            s.command.subscriber_builder().buffer_size(afc_ipc::COMMAND_BUFFER).create().unwrap(),
         )
     });
     while s.command.dynamic_config_publishers() == 0 {

@@ -246,8 +246,11 @@ fn a_live_gain_change_in_lockstep_takes_effect_at_the_acknowledged_cycle() {
             assert_eq!(bits(&a[i], f), bits(&b[i], f), "cycle {i} {f} differs before the change at {k}");
         }
     }
-    let first =
-        (k as usize + 1..10000).find(|&i| bits(&a[i], "u") != bits(&b[i], "u")).expect("the change changed nothing");
+    // Through the end of the run: how far lockstep has got when the change lands depends on the
+    // machine's speed.
+    let first = (k as usize + 1..a.len())
+        .find(|&i| bits(&a[i], "u") != bits(&b[i], "u"))
+        .unwrap_or_else(|| panic!("the change at cycle {k} changed nothing"));
     assert_eq!(first, k as usize + 1, "gamma1 acts through the update of the change's own step");
 }
 

@@ -182,7 +182,12 @@ impl Ports {
         Ok(Ports {
             state: services.state.publisher_builder().create().context("state publisher")?,
             status: services.status.publisher_builder().create().context("status publisher")?,
-            command: services.command.subscriber_builder().buffer_size(16).create().context("command subscriber")?,
+            command: services
+                .command
+                .subscriber_builder()
+                .buffer_size(afc_ipc::COMMAND_BUFFER)
+                .create()
+                .context("command subscriber")?,
             notifier: services.state_event.notifier_builder().create().context("state notifier")?,
             command_events: services.command_event.listener_builder().create().context("command listener")?,
             services,

@@ -389,6 +389,22 @@ fn above_best_effort(rt: &afc_config::RuntimeConfig, lockstep: bool) -> (String,
     afc_rt::setup::current_policy()
 }
 
+/// A controller that sends the HAL its commands but not the logger's copy (a build from before
+/// `command_log`) leaves the log without a command: says so. Returns true (checked).
+fn warn_without_log_copy(services: &afc_ipc::Services, deployment: &str) -> bool {
+    if services.command.dynamic_config().number_of_publishers() > 0
+        && services.command_log.dynamic_config().number_of_publishers() == 0
+    {
+        eprintln!(
+            "afc logger: WARNING: a controller publishes commands on {} but not their copy on {}: an older build? \
+             This log will hold no /command; run the HAL, controller and logger of one build",
+            afc_ipc::service_name(deployment, "command"),
+            afc_ipc::service_name(deployment, "command_log")
+        );
+    }
+    true
+}
+
 pub fn run(args: LoggerArgs) -> Result<()> {
     signals::install();
     let text = std::fs::read_to_string(&args.role.config)
@@ -426,8 +442,6 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         from_zero: services.state.dynamic_config().number_of_publishers() == 0,
     };
     let mut command = Topic::<CommandSample> {
-        // The controller's copy for the log: the HAL's own `command` service gets no second
-        // subscriber on the round trip's path.
         sub: services.command_log.subscriber_builder().buffer_size(buffer).create().context("command subscriber")?,
         relay: Some(live.command.publisher_builder().create().context("live command publisher")?),
         channel: 1,
@@ -463,6 +477,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     super::sd_notify("READY=1");
     let mut idle_after_stop = 0;
     let mut rounds = 0u32;
+    let mut copy_checked = false;
     loop {
         let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
@@ -471,6 +486,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         // a round trip apart): looked at when the cycle topics are drained, and every 64th round
         // of a logger that never is, rather than in every round of a busy one.
         rounds = rounds.wrapping_add(1);
+        copy_checked = copy_checked || (state.count.logged > 100 && warn_without_log_copy(&services, &rt.deployment));
         // A viewer that joined since gets the kept ones (the relays otherwise hand them over
         // only when they next send).
         if !any || rounds.is_multiple_of(64) {
@@ -492,13 +508,11 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         }
     }
     let (st, cm, hs) = (state.count, command.count, status.count);
-    let logged = st.logged + cm.logged + hs.logged;
     let (files, disk_full, not_written) = match mcap {
         Some(m) => m.finish()?,
         None => (Vec::new(), false, 0),
     };
-    for f in [state.csv, command.csv, status.csv].into_iter().flatten() {
-        let mut f = f;
+    for mut f in [state.csv, command.csv, status.csv].into_iter().flatten() {
         f.flush()?;
     }
     let report = LoggerReport {
@@ -507,7 +521,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         log_files: files.iter().map(|p| p.display().to_string()).collect(),
         disk_full,
         not_written_disk_full: not_written,
-        samples_logged: logged,
+        samples_logged: st.logged + cm.logged + hs.logged,
         samples_lost: st.lost + cm.lost + hs.lost,
         cpu_s: afc_rt::clock::process_cpu_ns() as f64 * 1e-9,
         sched_policy,
