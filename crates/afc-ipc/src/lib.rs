@@ -127,9 +127,9 @@ pub struct CommandSample {
     /// Commands this controller process has published before this one (a restarted controller
     /// starts again at 0): lets the logger count the commands it missed.
     pub index: u64,
-    /// Time spent in the control step, ns: the AFCMAC and what of the reference was not prepared
-    /// while the controller waited (since 6149a44 the reference's step is normally prepared
-    /// ahead, so this is mostly the AFCMAC's part).
+    /// Time spent in the control step, ns: the AFCMAC, and the reference's step where it was not
+    /// prepared while the controller waited (`Law::prepare`; normally it is, so this is mostly the
+    /// AFCMAC's part).
     pub compute_ns: u64,
     /// CLOCK_MONOTONIC when the controller received the state sample, ns.
     pub t_rx_mono_ns: u64,

@@ -312,6 +312,7 @@ fn shared_pairs(me: &Path, last: usize) {
     if pairs == 0 {
         return;
     }
+    // The default on one CPU: both blocking, the logger elsewhere.
     let shared = &placements(last)[2];
     println!();
     println!("One CPU, alternating pairs of {seconds} s each ({}):", shared.0);
