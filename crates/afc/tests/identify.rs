@@ -166,6 +166,8 @@ fn a_drawn_servo_is_identified_through_the_processes_within_5_percent() {
     let hal: afc_report::HalReport = afc_report::read(&out.join("hal-report.json")).unwrap();
     assert_eq!(hal.end_of_run, Some(s.experiment.cycles - 1));
     assert_eq!(hal.stopped_by_signal, None);
+    // The experiment's commands carry no tracking error: the HAL's own report has no figures.
+    assert_eq!(hal.tracking, None, "tracking figures over an experiment");
 
     // The record's torque is the HAL's applied torque, cycle by cycle, as the logger logged it.
     let tape = read_record(Path::new(&s.files.record)).unwrap();

@@ -614,7 +614,8 @@ impl<H: LoopBackend> Loop<H> {
         match self.policy.on_written(k, write, r.map_err(|e| e.kind())) {
             Some(react) => self.react(react),
             None => {
-                if let Some(c) = cmd {
+                // An experiment's command tracks no reference: its `e` is no tracking error.
+                if let Some(c) = cmd.filter(|c| c.flags & command_flags::IDENTIFY == 0) {
                     self.summary.push(k, c.e, c.u, c.d_hat, c.w_norm);
                 }
             }
