@@ -208,8 +208,11 @@ fn in_real_time_at_50_hz_too() {
     let _g = serial();
     // The wall-clock period, with whatever this machine's late wake-ups make the HAL hold: the
     // fit reads the torque the HAL applied, so a held command is accounted for.
+    // This VM's host stalls a FIFO sleeper by up to 70-90 ms a minute (measured at 50 Hz): the
+    // HAL's default tolerance, 3 cycles, would stop the experiment at such a stall. The test is of
+    // the fit on a wall-clock run, not of the machine: the HAL holds through up to 1 s.
     let servo = draw(29);
-    let (cfg, out) = config("realtime", 0.02, servo, LIMITS, "");
+    let (cfg, out) = config("realtime", 0.02, servo, LIMITS, "[hal]\nmax_misses = 50");
     let (s, o) = finish(identify(&cfg, &out, &[]));
     assert!(o.status.success(), "afc identify failed: {}", String::from_utf8_lossy(&o.stderr));
     no_processes_left(&cfg);
