@@ -141,7 +141,8 @@ pub struct HalReport {
     pub commands_held: u64,
     /// Cycles during which the logger's node was dead or absent (a status flag, nothing more).
     pub cycles_logger_dead: u64,
-    /// The tracking figures over the commands the HAL applied; `None` when it applied none.
+    /// The tracking figures over the AFCMAC commands the HAL applied; `None` when it applied none
+    /// (no command, or only an identification experiment's, which tracks no reference).
     pub tracking: Option<Summary>,
     pub wakeup: Stats,
     /// State published to command received, minus the controller's compute time.
