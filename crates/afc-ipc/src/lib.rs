@@ -974,6 +974,48 @@ pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSett
     })
 }
 
+/// A controller's side of the round trip (the AFCMAC controller's, or the identification
+/// experiment's): the command for the HAL, its notification, and then the logger's copy on
+/// `command_log`, in that order, so the copy is off the HAL's wait.
+pub struct CommandSender {
+    command: iceoryx2::port::publisher::Publisher<ipc::Service, CommandSample, ()>,
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    log: iceoryx2::port::publisher::Publisher<ipc::Service, CommandSample, ()>,
+}
+
+impl core::fmt::Debug for CommandSender {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("CommandSender")
+    }
+}
+
+impl CommandSender {
+    pub fn open(services: &Services) -> Result<Self, IpcError> {
+        Ok(CommandSender {
+            command: services.command.publisher_builder().create().map_err(|e| ioerr("command publisher", e))?,
+            notifier: services.command_event.notifier_builder().create().map_err(|e| ioerr("command notifier", e))?,
+            log: services.command_log.publisher_builder().create().map_err(|e| ioerr("command log publisher", e))?,
+        })
+    }
+
+    /// Connects to the subscribers and listeners there are now (it allocates): before the loop,
+    /// not inside its first send.
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        let _ = self.command.update_connections();
+        let _ = self.log.update_connections();
+        let _ = self.notifier.update_connections();
+    }
+
+    /// Sends `cmd` to the HAL and wakes it, then sends the logger's copy. A failed send is not
+    /// retried: the HAL counts the command as missed, the logger as lost.
+    pub fn send(&self, cmd: CommandSample) {
+        let _ = self.command.send_copy(cmd);
+        let _ = self.notifier.notify();
+        let _ = self.log.send_copy(cmd);
+    }
+}
+
 /// Samples a subscriber of the live services may fall behind the logger before it loses the oldest.
 pub const LIVE_BUFFER: usize = 4096;
 

@@ -189,14 +189,11 @@ type Ipc = afc_ipc::iceoryx2::service::ipc::Service;
 /// The controller's ports.
 struct Ports {
     state: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>,
-    command: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
-    /// The same commands for the logger, sent after the HAL's.
-    command_log: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
+    /// The command for the HAL, its notification (the HAL blocks on it), the logger's copy.
+    command: afc_ipc::CommandSender,
     /// The start record, for the logger (and replay).
     start: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, afc_ipc::ControllerStart, ()>,
     listener: afc_ipc::iceoryx2::port::listener::Listener<Ipc>,
-    /// Tells the HAL a command is there (it blocks on it).
-    notifier: afc_ipc::iceoryx2::port::notifier::Notifier<Ipc>,
     _services: afc_ipc::Services,
     _node: afc_ipc::iceoryx2::node::Node<Ipc>,
 }
@@ -210,11 +207,9 @@ impl Ports {
             // One sample: the HAL's publisher (safe overflow) replaces one not yet taken with
             // its successor, so the one waiting is always the newest.
             state: services.state.subscriber_builder().buffer_size(1).create().context("state subscriber")?,
-            command: services.command.publisher_builder().create().context("command publisher")?,
-            command_log: services.command_log.publisher_builder().create().context("command log publisher")?,
+            command: afc_ipc::CommandSender::open(&services)?,
             start: services.controller_start.publisher_builder().create().context("start record publisher")?,
             listener: services.state_event.listener_builder().create().context("state listener")?,
-            notifier: services.command_event.notifier_builder().create().context("command notifier")?,
             _services: services,
             _node: node,
         })
@@ -455,9 +450,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
             tuner.mailbox.decide(if kept { tune::LIST_KEPT } else { tune::LIST_DISCARDED });
             publish_start(&ports, &cfg_text, &stepper.law, snapshots.restored, if kept { loaded.len() } else { 0 });
             // Connect to the subscribers now (it allocates), not inside the first send.
-            let _ = ports.command.update_connections();
-            let _ = ports.command_log.update_connections();
-            let _ = ports.notifier.update_connections();
+            ports.command.update_connections();
             (cpu0, wall0) = (afc_rt::clock::thread_cpu_ns(), now_ns());
             alloc_count::enter();
         }
@@ -465,11 +458,9 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
             continue;
         }
         let cmd = stepper.answer(&s, t_rx, &tuner.mailbox);
-        let _ = ports.command.send_copy(cmd);
-        let _ = ports.notifier.notify();
-        // Off the round trip, once the answer is out: the logger's copy, the compute time's
+        ports.command.send(cmd);
+        // Off the round trip, once the answer (and the logger's copy) is out: the compute time's
         // record, the state events of samples taken without blocking, the next cycle's reference.
-        let _ = ports.command_log.send_copy(cmd);
         stepper.compute.record(cmd.compute_ns);
         afc_ipc::consume_events(&ports.listener);
         snapshots.store(s.seq, &stepper.law.ctrl);

@@ -47,11 +47,9 @@ type Ipc = afc_ipc::iceoryx2::service::ipc::Service;
 struct Ports {
     state: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>,
     status: afc_ipc::iceoryx2::port::subscriber::Subscriber<Ipc, HalStatus, ()>,
-    command: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
-    /// The same commands for the logger, sent after the HAL's.
-    command_log: afc_ipc::iceoryx2::port::publisher::Publisher<Ipc, CommandSample, ()>,
+    /// The command for the HAL, its notification, the logger's copy.
+    command: afc_ipc::CommandSender,
     listener: afc_ipc::iceoryx2::port::listener::Listener<Ipc>,
-    notifier: afc_ipc::iceoryx2::port::notifier::Notifier<Ipc>,
     _services: afc_ipc::Services,
     _node: afc_ipc::iceoryx2::node::Node<Ipc>,
 }
@@ -67,10 +65,8 @@ impl Ports {
         Ok(Ports {
             state: services.state.subscriber_builder().buffer_size(buffer).create().context("state subscriber")?,
             status: services.status.subscriber_builder().buffer_size(buffer).create().context("status subscriber")?,
-            command: services.command.publisher_builder().create().context("command publisher")?,
-            command_log: services.command_log.publisher_builder().create().context("command log publisher")?,
+            command: afc_ipc::CommandSender::open(&services)?,
             listener: services.state_event.listener_builder().create().context("state listener")?,
-            notifier: services.command_event.notifier_builder().create().context("command notifier")?,
             _services: services,
             _node: node,
         })
@@ -328,9 +324,7 @@ fn serve(cfg: &Config, ports: &Ports, id: &mut Identifier, shared: &Shared) -> (
                 // to the subscribers now (it allocates), then nothing more may. The status
                 // subscriber too: the HAL's status publisher may have appeared since its last
                 // receive, and the first receive that sees it connects (and allocates).
-                let _ = ports.command.update_connections();
-                let _ = ports.command_log.update_connections();
-                let _ = ports.notifier.update_connections();
+                ports.command.update_connections();
                 let _ = ports.status.update_connections();
                 (cpu0, wall0) = (afc_rt::clock::thread_cpu_ns(), now_ns());
                 alloc_count::enter();
@@ -358,9 +352,7 @@ fn serve(cfg: &Config, ports: &Ports, id: &mut Identifier, shared: &Shared) -> (
             }
         }
         let cmd = id.command(k, index, now_ns());
-        let _ = ports.command.send_copy(cmd);
-        let _ = ports.notifier.notify();
-        let _ = ports.command_log.send_copy(cmd);
+        ports.command.send(cmd);
         afc_ipc::consume_events(&ports.listener);
         index += 1;
         answered = Some(k);

@@ -390,8 +390,13 @@ fn above_best_effort(rt: &afc_config::RuntimeConfig, lockstep: bool) -> (String,
 }
 
 /// A controller that sends the HAL its commands but not the logger's copy (a build from before
-/// `command_log`) leaves the log without a command: says so. Returns true (checked).
-fn warn_without_log_copy(services: &afc_ipc::Services, deployment: &str) -> bool {
+/// `command_log`) leaves the log without a command: says so. Looks once (then sets `checked`),
+/// when more than 100 states are logged: by then the controller is up.
+fn check_log_copy(checked: &mut bool, logged: u64, services: &afc_ipc::Services, deployment: &str) {
+    if *checked || logged <= 100 {
+        return;
+    }
+    *checked = true;
     if services.command.dynamic_config().number_of_publishers() > 0
         && services.command_log.dynamic_config().number_of_publishers() == 0
     {
@@ -402,7 +407,6 @@ fn warn_without_log_copy(services: &afc_ipc::Services, deployment: &str) -> bool
             afc_ipc::service_name(deployment, "command_log")
         );
     }
-    true
 }
 
 pub fn run(args: LoggerArgs) -> Result<()> {
@@ -482,11 +486,11 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= status.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        check_log_copy(&mut copy_checked, state.count.logged, &services, &rt.deployment);
         // The start and change records are rare (one per controller start, one per change, each
         // a round trip apart): looked at when the cycle topics are drained, and every 64th round
         // of a logger that never is, rather than in every round of a busy one.
         rounds = rounds.wrapping_add(1);
-        copy_checked = copy_checked || (state.count.logged > 100 && warn_without_log_copy(&services, &rt.deployment));
         // A viewer that joined since gets the kept ones (the relays otherwise hand them over
         // only when they next send).
         if !any || rounds.is_multiple_of(64) {
