@@ -483,19 +483,20 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let mut rounds = 0u32;
     let mut copy_checked = false;
     loop {
-        let mut any = state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        // The start and change records first, in every round: a controller sends its start
+        // before its first command, and a log cut short (a killed logger's) replays only with the
+        // start records of what it holds. Looking costs a receive on an empty queue; leaving them
+        // to an idle round put one at the end of a short lockstep run whose logger never idled.
+        let mut any = starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
+        any |= state.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= command.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         any |= status.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
         check_log_copy(&mut copy_checked, state.count.logged, &services, &rt.deployment);
-        // The start and change records are rare (one per controller start, one per change, each
-        // a round trip apart): looked at when the cycle topics are drained, and every 64th round
-        // of a logger that never is, rather than in every round of a busy one.
         rounds = rounds.wrapping_add(1);
         // A viewer that joined since gets the kept ones (the relays otherwise hand them over
-        // only when they next send).
+        // only when they next send): when idle, and every 64th round of a busy logger.
         if !any || rounds.is_multiple_of(64) {
-            any |= starts.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
-            any |= changes.drain(&mut mcap, &mut times, order, offset, &mut buf)?;
             starts.connect_viewers();
             changes.connect_viewers();
         }
