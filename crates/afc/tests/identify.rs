@@ -85,6 +85,12 @@ travel = 2.0              # rad either side of where the axis starts
 max_speed = 5.0           # rad/s
 ";
 
+/// For the tests in real time: this VM's host stalls a lone SCHED_FIFO sleeper by up to 70-90 ms
+/// a minute (measured at 50 Hz), and the HAL's default tolerance, 3 cycles, would stop the
+/// experiment at such a stall with its safe reaction. These tests are of the fit and of the stop
+/// on a wall-clock run, not of the machine: the HAL holds through up to 1 s at 50 Hz.
+const HOLD_THROUGH_STALLS: &str = "[hal]\nmax_misses = 50";
+
 /// The experiment's limits as the library's tests use them.
 const LIMITS: &str = "torque_limit = 2.0\ntravel = 3.0\nmax_speed = 5.0\ninertia_range = [0.02, 0.2]";
 
@@ -208,11 +214,8 @@ fn in_real_time_at_50_hz_too() {
     let _g = serial();
     // The wall-clock period, with whatever this machine's late wake-ups make the HAL hold: the
     // fit reads the torque the HAL applied, so a held command is accounted for.
-    // This VM's host stalls a FIFO sleeper by up to 70-90 ms a minute (measured at 50 Hz): the
-    // HAL's default tolerance, 3 cycles, would stop the experiment at such a stall. The test is of
-    // the fit on a wall-clock run, not of the machine: the HAL holds through up to 1 s.
     let servo = draw(29);
-    let (cfg, out) = config("realtime", 0.02, servo, LIMITS, "[hal]\nmax_misses = 50");
+    let (cfg, out) = config("realtime", 0.02, servo, LIMITS, HOLD_THROUGH_STALLS);
     let (s, o) = finish(identify(&cfg, &out, &[]));
     assert!(o.status.success(), "afc identify failed: {}", String::from_utf8_lossy(&o.stderr));
     no_processes_left(&cfg);
@@ -302,9 +305,9 @@ fn a_malformed_identify_key_is_a_config_error_before_anything_starts() {
 #[test]
 fn ctrl_c_stops_the_experiment_with_the_hals_safe_stop() {
     let _g = serial();
-    // In real time, so the experiment is still running when the signal comes; at 50 Hz, which
-    // this shared VM keeps (at 1 kHz its late wake-ups can make the HAL react on their own).
-    let (cfg, out) = config("sigint", 0.02, draw(7), LIMITS, "");
+    // In real time, so the experiment is still running when the signal comes; at 50 Hz, and
+    // holding through this VM's stalls, so that the HAL's only reaction is to the signal.
+    let (cfg, out) = config("sigint", 0.02, draw(7), LIMITS, HOLD_THROUGH_STALLS);
     let child = identify(&cfg, &out, &[]);
     // Wait until the HAL is running cycles: its state appears in the log's directory soon after.
     let t0 = Instant::now();
