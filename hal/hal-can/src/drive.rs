@@ -52,6 +52,12 @@ impl PowerStateMachine {
         }
     }
 
+    /// Whether the drive's own cycles change something: a fault reset under way, or a quick stop
+    /// or fault reaction braking the motor. Otherwise a cycle without a controlword is a no-op.
+    pub fn in_transition(&self) -> bool {
+        self.resetting.is_some() || matches!(self.state, DriveState::QuickStopActive | DriveState::FaultReactionActive)
+    }
+
     /// Whether the motor is energised and follows the target torque.
     pub fn enabled(&self) -> bool {
         self.state == DriveState::OperationEnabled

@@ -37,6 +37,9 @@ pub mod od;
 mod sdo;
 pub mod wire;
 
+/// The longest an idle drive sleeps before it looks at its stop flag again.
+const IDLE_WAKE: Duration = Duration::from_millis(50);
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -434,10 +437,7 @@ impl VirtualDrive {
         self.boot_up();
         while !stop.load(Ordering::Relaxed) {
             let now = Instant::now();
-            let mut until = self.next_heartbeat.min(now + Duration::from_millis(2));
-            if let Some(due) = self.wire.next_due() {
-                until = until.min(due);
-            }
+            let until = self.next_wake(now);
             if let Some(f) = self.bus.recv(until.saturating_duration_since(now))? {
                 self.handle(f);
                 while let Some(f) = self.bus.try_recv()? {
@@ -448,6 +448,49 @@ impl VirtualDrive {
             self.supervise();
         }
         Ok(self.report())
+    }
+
+    /// When the drive next has something to do without a frame arriving: its heartbeat, an answer
+    /// whose wire time ends, a supervision deadline (heartbeat consumer, life guarding, RPDO
+    /// deadline), an event timer, a pending mode switch, and its own cycle while SYNC is quiet and
+    /// that cycle changes something (a fault reset, a braking). At most [`IDLE_WAKE`] away, so a
+    /// stop request is seen. An idle drive sleeps instead of polling: under the test guest's
+    /// software emulation a 2 ms poll took a whole CPU from the processes starting beside it.
+    fn next_wake(&self, now: Instant) -> Instant {
+        let mut at = now + IDLE_WAKE;
+        let mut take = |t: Option<Instant>| {
+            if let Some(t) = t {
+                at = at.min(t);
+            }
+        };
+        take((self.od.get(0x1017, 0) > 0).then_some(self.next_heartbeat));
+        take(self.wire.next_due());
+        // The checks in `supervise` trip strictly after their time: one millisecond past it.
+        let past = Duration::from_millis(1);
+        let consumer = self.od.get(0x1016, 1) & 0xFFFF;
+        if consumer != 0 && !self.consumer_tripped {
+            take(self.consumer_seen.map(|t| t + Duration::from_millis(consumer as u64) + past));
+        }
+        let life = self.od.get(0x100C, 0) * self.od.get(0x100D, 0);
+        if life != 0 && !self.guard_tripped {
+            take(self.guard_seen.map(|t| t + Duration::from_millis(life as u64) + past));
+        }
+        let deadline = self.od.get(0x1400, 5);
+        if deadline > 0 && self.nmt == 0x05 && !self.rpdo_tripped {
+            take(self.last_rpdo.map(|t| t + Duration::from_millis(deadline as u64) + past));
+        }
+        for i in 0..PDOS {
+            if self.od.get(0x1800 + i, 2) >= 254 && self.od.get(0x1800 + i, 5) > 0 {
+                take(Some(self.tpdo_event[i as usize]));
+            }
+        }
+        take(self.mode_pending.map(|(_, t)| t));
+        if self.psm.in_transition() {
+            let period = Duration::from_micros(self.od.get(0x1006, 0).max(1000) as u64);
+            let quiet_from = self.last_sync.map_or(now, |t| t + 2 * period + Duration::from_micros(1));
+            take(Some(quiet_from.max(self.last_tick + period)));
+        }
+        at
     }
 
     /// The boot-up message and pre-operational (CiA 301), the consumer not yet armed.
@@ -574,8 +617,6 @@ impl VirtualDrive {
         if hb > 0 && now >= self.next_heartbeat {
             self.send(cob::HEARTBEAT + self.s.node as u32, &[self.nmt]);
             self.next_heartbeat = now + Duration::from_millis(hb as u64);
-        } else if hb == 0 {
-            self.next_heartbeat = now + Duration::from_millis(5);
         }
         let consumer = self.od.get(0x1016, 1);
         let time = Duration::from_millis((consumer & 0xFFFF) as u64);
