@@ -878,6 +878,13 @@ impl Default for ServiceSettings {
 /// takes `command_log`): the HAL's own buffer of late answers.
 pub const COMMAND_BUFFER: usize = 16;
 
+/// The largest subscriber buffer of the rare topics (start records, parameter changes): the
+/// logger's and the live viewers' buffers of them, at most [`LIVE_HISTORY`]. Sized for them, not
+/// for the state stream: each publisher's segment holds room for every subscriber's buffer, and
+/// `mlockall` faults all of it in (16 384-sample buffers cost 21-28 MB a publisher, about 2 s of
+/// a controller's start in the emulated test guest).
+pub const RARE_BUFFER: usize = 64;
+
 /// The services of a deployment.
 pub struct Services {
     pub state: ps_factory::PortFactory<ipc::Service, StateSample, ()>,
@@ -960,6 +967,7 @@ fn event(
 
 /// Opens (or creates) all services of a deployment.
 pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSettings) -> Result<Services, IpcError> {
+    let rare = ServiceSettings { max_buffer: RARE_BUFFER };
     Ok(Services {
         state: pubsub(node, deployment, "state", s)?,
         // The HAL's alone: sized for its buffer, not the logger's (each publisher's segment holds
@@ -967,8 +975,8 @@ pub fn open_services(node: &Node<ipc::Service>, deployment: &str, s: ServiceSett
         command: pubsub(node, deployment, "command", ServiceSettings { max_buffer: COMMAND_BUFFER })?,
         command_log: pubsub(node, deployment, "command_log", s)?,
         status: pubsub(node, deployment, "hal_status", s)?,
-        controller_start: pubsub(node, deployment, "controller_start", s)?,
-        param_change: pubsub(node, deployment, "param_change", s)?,
+        controller_start: pubsub(node, deployment, "controller_start", rare)?,
+        param_change: pubsub(node, deployment, "param_change", rare)?,
         state_event: event(node, deployment, "state_event")?,
         command_event: event(node, deployment, "command_event")?,
     })
@@ -1049,12 +1057,13 @@ impl core::fmt::Debug for LiveServices {
 /// Opens (or creates) the live services of a deployment ([`LiveServices`]).
 pub fn open_live_services(node: &Node<ipc::Service>, deployment: &str) -> Result<LiveServices, IpcError> {
     let s = ServiceSettings { max_buffer: LIVE_BUFFER };
+    let rare = ServiceSettings { max_buffer: RARE_BUFFER };
     Ok(LiveServices {
         state: pubsub(node, deployment, "live/state", s)?,
         command: pubsub(node, deployment, "live/command", s)?,
         status: pubsub(node, deployment, "live/hal_status", s)?,
-        controller_start: pubsub_with_history(node, deployment, "live/controller_start", s, LIVE_HISTORY)?,
-        param_change: pubsub_with_history(node, deployment, "live/param_change", s, LIVE_HISTORY)?,
+        controller_start: pubsub_with_history(node, deployment, "live/controller_start", rare, LIVE_HISTORY)?,
+        param_change: pubsub_with_history(node, deployment, "live/param_change", rare, LIVE_HISTORY)?,
     })
 }
 

@@ -357,7 +357,12 @@ fn replay_topics(
         keeps_time: false,
     };
     let changes = Topic::<ParamChange> {
-        sub: services.param_change.subscriber_builder().buffer_size(64).create().context("change subscriber")?,
+        sub: services
+            .param_change
+            .subscriber_builder()
+            .buffer_size(afc_ipc::RARE_BUFFER)
+            .create()
+            .context("change subscriber")?,
         relay: Some(live.param_change.publisher_builder().create().context("live change publisher")?),
         from_zero: services.param_change.dynamic_config().number_of_publishers() == 0,
         channel: 4,
@@ -406,6 +411,41 @@ fn check_log_copy(checked: &mut bool, logged: u64, services: &afc_ipc::Services,
             afc_ipc::service_name(deployment, "command"),
             afc_ipc::service_name(deployment, "command_log")
         );
+    }
+}
+
+/// The logger's pause between rounds. A running loop sends every period: after an empty round
+/// the logger looks again in a millisecond. After [`Idle::ROUNDS_BEFORE_NAP`] empty rounds in a
+/// row (50 ms without a sample, longer than any period it logs: before the first sample, after
+/// the last) it looks ten times less often. A logger that woke every millisecond with nothing to
+/// read took most of a CPU in the emulated test guest from the controller and the HAL starting
+/// beside it.
+#[derive(Debug, Default)]
+struct Idle {
+    empty_rounds: u32,
+    /// Empty rounds since the stop request.
+    empty_after_stop: u32,
+}
+
+impl Idle {
+    const ROUNDS_BEFORE_NAP: u32 = 50;
+
+    fn after_round(&mut self, any: bool) {
+        if any {
+            self.empty_rounds = 0;
+            return;
+        }
+        self.empty_rounds = self.empty_rounds.saturating_add(1);
+        let ms = if self.empty_rounds < Self::ROUNDS_BEFORE_NAP { 1 } else { 10 };
+        std::thread::sleep(Duration::from_millis(ms));
+    }
+
+    /// After a stop request: whether everything queued is drained (three empty rounds).
+    fn drained_after_stop(&mut self, any: bool) -> bool {
+        if !any {
+            self.empty_after_stop += 1;
+        }
+        self.empty_after_stop >= 3
     }
 }
 
@@ -479,7 +519,7 @@ pub fn run(args: LoggerArgs) -> Result<()> {
     let mut times = CycleTimes::new();
     ready("logger");
     super::sd_notify("READY=1");
-    let mut idle_after_stop = 0;
+    let mut idle = Idle::default();
     let mut rounds = 0u32;
     let mut copy_checked = false;
     loop {
@@ -502,14 +542,11 @@ pub fn run(args: LoggerArgs) -> Result<()> {
         }
         if signals::stop_requested() {
             // Drain what is still queued, then stop.
-            if !any {
-                idle_after_stop += 1;
-                if idle_after_stop >= 3 {
-                    break;
-                }
+            if idle.drained_after_stop(any) {
+                break;
             }
-        } else if !any {
-            std::thread::sleep(Duration::from_millis(1));
+        } else {
+            idle.after_round(any);
         }
     }
     let (st, cm, hs) = (state.count, command.count, status.count);
