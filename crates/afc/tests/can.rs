@@ -24,10 +24,27 @@ use common::{afc, pid_of, root, spawn_run, u};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
+thread_local! {
+    /// This test's speed (libtest runs each test on a thread of its own), measured by `serial`.
+    static SPEED: can_testkit::Speed = can_testkit::Speed::measure();
+}
+
+/// `nominal` (a budget for the idle test guest) stretched by how fast the machine runs now.
+fn budget(nominal: Duration) -> Duration {
+    SPEED.with(|s| s.budget(nominal))
+}
+
+/// The stretch of this test's budgets, for failure messages.
+fn speed() -> String {
+    SPEED.with(|s| s.describe())
+}
+
 /// One CAN test at a time (they share vcan0), and only where vcan0 exists: elsewhere a failure
-/// that says how to get it.
+/// that says how to get it. Measures the test's speed and prints it (libtest shows it with a
+/// failure).
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     let g = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    println!("{}", speed());
     assert!(
         Path::new("/sys/class/net/vcan0").exists(),
         "vcan0 is not available, and the CAN tests need it. tools/test runs them where it exists: \
@@ -38,9 +55,25 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     g
 }
 
-/// A copy of a shipped config with its own deployment name, `replace` applied, `extra` appended.
+/// A copy of a shipped config with its own deployment name, `replace` applied, `extra` appended,
+/// and the supervisor's wait for each process (20 s by default) stretched by the test's speed.
 fn test_config(base: &str, name: &str, replace: &[(&str, &str)], extra: &str) -> (PathBuf, PathBuf) {
-    let (cfg, out, _) = common::test_config("c", base, name, replace, extra);
+    let ready = budget(Duration::from_secs(20)).as_secs_f64();
+    let extra = if extra.contains("[supervisor]") {
+        extra.replacen("[supervisor]", &format!("[supervisor]\nready_timeout = {ready}"), 1)
+    } else {
+        format!("{extra}\n[supervisor]\nready_timeout = {ready}\n")
+    };
+    // The master's waits for the drive's answers too (500 ms, 5 s and 2 s by default).
+    let can = format!(
+        "[can]\nsdo_timeout = {}\nboot_timeout = {}\nenable_timeout = {}\n",
+        budget(Duration::from_millis(500)).as_secs_f64(),
+        budget(Duration::from_secs(5)).as_secs_f64(),
+        budget(Duration::from_secs(2)).as_secs_f64()
+    );
+    let mut replace = replace.to_vec();
+    replace.push(("[can]\n", &can));
+    let (cfg, out, _) = common::test_config("c", base, name, &replace, &extra);
     (cfg, out)
 }
 
@@ -49,7 +82,7 @@ fn finish(child: Child, ok: bool) -> RunSummary {
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     if ok {
-        assert!(out.status.success(), "afc run failed: {stderr}");
+        assert!(out.status.success(), "afc run failed ({}): {stderr}", speed());
     }
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}): {stderr}"))
 }
@@ -445,7 +478,7 @@ fn error_frames_are_decoded_counted_and_bus_off_stops_the_drive() {
     let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
     let t = Instant::now();
     let mut enabled = false;
-    while t.elapsed() < Duration::from_secs(60) && !enabled {
+    while t.elapsed() < budget(Duration::from_secs(60)) && !enabled {
         if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100))
             && id == 0x180 + N
             && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27
@@ -453,7 +486,7 @@ fn error_frames_are_decoded_counted_and_bus_off_stops_the_drive() {
             enabled = true;
         }
     }
-    assert!(enabled, "the drive never reported operation enabled");
+    assert!(enabled, "the drive never reported operation enabled ({})", speed());
     std::thread::sleep(Duration::from_millis(200));
     // Five controller warnings (CAN_ERR_CRTL, RX warning), then bus-off (CAN_ERR_BUSOFF).
     for _ in 0..5 {
@@ -500,7 +533,7 @@ fn a_killed_hal_leaves_the_drive_to_fault_by_itself() {
     let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
     let t = Instant::now();
     let mut enabled = false;
-    while t.elapsed() < Duration::from_secs(60) && !enabled {
+    while t.elapsed() < budget(Duration::from_secs(60)) && !enabled {
         if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100)) {
             enabled = id == 0x180 + N && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27;
         }

@@ -7,14 +7,33 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use can_testkit::Speed;
 use hal_can::bus::{Bus, Received};
 use hal_can::master::MasterSettings;
 use hal_can::vdrive::{DriveReport, DriveSettings, VirtualDrive};
 use hal_can::{CanSettings, Sdo, Units, cob};
 use plant::{PlantModel, Servo, ServoParams};
 
-/// Fails, saying how to get it, where vcan0 is not available.
+thread_local! {
+    /// This test's speed (libtest runs each test on a thread of its own): measured at its first use.
+    static SPEED: Speed = Speed::measure();
+}
+
+/// How fast the machine runs now, measured when the test starts: every timeout of the settings
+/// below is a nominal budget for the idle guest, stretched by it.
+pub fn speed() -> Speed {
+    SPEED.with(|s| *s)
+}
+
+/// `nominal` stretched by this test's [`speed`].
+pub fn budget(nominal: Duration) -> Duration {
+    speed().budget(nominal)
+}
+
+/// Fails, saying how to get it, where vcan0 is not available; measures the test's [`speed`] and
+/// prints it (libtest shows it with a failure).
 pub fn need_vcan0() {
+    println!("{}", speed().describe());
     if let Err(e) = Bus::open_all("vcan0") {
         panic!(
             "vcan0 is not available ({e}), and these tests need it. tools/test runs them where it exists: \
@@ -39,15 +58,20 @@ pub fn can_settings(node: u8) -> CanSettings {
         max_torque_permille: 2000,
         torque_limit: 1.5,
         // The emulated guest stalls processes for hundreds of ms.
-        consumer_timeout_ms: 500,
-        rpdo_deadline_ms: 500,
+        consumer_timeout_ms: budget_ms(500),
+        rpdo_deadline_ms: budget_ms(500),
         torque_slope: 100_000,
         tpdo_timeout: 0.5,
-        sdo_timeout: Duration::from_secs(2),
-        enable_timeout: Duration::from_secs(5),
+        sdo_timeout: budget(Duration::from_secs(2)),
+        enable_timeout: budget(Duration::from_secs(5)),
         fault_resets: 1,
         ..CanSettings::example("vcan0", node)
     }
+}
+
+/// A drive watchdog of `nominal` ms, stretched by this test's [`speed`] (within 16 bits).
+fn budget_ms(nominal: u16) -> u16 {
+    budget(Duration::from_millis(nominal.into())).as_millis().min(u16::MAX.into()) as u16
 }
 
 pub fn settings(node: u8, lockstep: bool) -> MasterSettings {
@@ -55,7 +79,7 @@ pub fn settings(node: u8, lockstep: bool) -> MasterSettings {
         can: can_settings(node),
         period: Duration::from_millis(10),
         lockstep,
-        lockstep_wait: Duration::from_millis(200),
+        lockstep_wait: budget(Duration::from_millis(200)),
         order: 2,
         energise: true,
     }
