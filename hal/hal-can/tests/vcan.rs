@@ -122,6 +122,9 @@ fn a_panic_with_the_drive_enabled_still_stops_it() {
     // or more), so that the stop can only have come from Drop.
     let drive = DriveThread::start(node);
     let r = std::panic::catch_unwind(|| {
+        // As the HAL process does: the backtrace (resolved slowly under emulation, longer than
+        // the drive's watchdogs when the guest is busy) waits until the drop has stopped the drive.
+        let _stop_first = afc_rt::panic::StopFirst::new();
         let mut s = settings(node, true);
         s.can.consumer_timeout_ms = 30_000;
         s.can.rpdo_deadline_ms = 30_000;
