@@ -82,11 +82,25 @@ pub fn invalid_commands_change_nothing<H: Hal>(mut make: impl FnMut() -> H, ex: 
         a.write(0, ex.valid_command).unwrap();
         b.write(0, ex.valid_command).unwrap();
         assert_eq!(kind(a.write(0, u)), Some(ErrorKind::InvalidCommand), "command {u} must be InvalidCommand");
-        a.read(1, &mut ma).unwrap();
-        b.read(1, &mut mb).unwrap();
+        // A held measurement repeats the last one (a drive whose answer came late on a busy bus
+        // or machine): it says nothing of the plant. Both plants take the same valid command
+        // each cycle until a cycle where both measurements are fresh, and are compared there.
+        for k in 1..=MAX_HELD_CYCLES {
+            a.read(k, &mut ma).unwrap();
+            b.read(k, &mut mb).unwrap();
+            if !ma.held && !mb.held {
+                break;
+            }
+            assert!(k < MAX_HELD_CYCLES, "command {u}: {MAX_HELD_CYCLES} cycles in a row held: {ma:?} {mb:?}");
+            a.write(k, ex.valid_command).unwrap();
+            b.write(k, ex.valid_command).unwrap();
+        }
         assert_eq!(ma, mb, "a rejected command {u} changed the plant");
     }
 }
+
+/// The cycles [`invalid_commands_change_nothing`] waits for two fresh measurements.
+const MAX_HELD_CYCLES: u64 = 10;
 
 pub fn measurements_are_finite<H: Hal>(mut make: impl FnMut() -> H, ex: Expectations) {
     let mut h = make();
