@@ -7,13 +7,13 @@
 //! - [`preflight`]: the report printed at start and by `afc preflight`.
 //! - [`signals`]: SIGINT/SIGTERM as a stop request the loops poll.
 //! - [`latency`]: HdrHistogram latency records, their percentiles and their log files.
-//! - [`panic`]: a panic hook that lets the drops stop the drive before the backtrace is resolved.
+//! - [`panic_stop`]: a panic hook that lets the drops stop the drive before the backtrace is resolved.
 //! - [`alloc_count`]: a global allocator that counts allocations made inside real-time sections.
 
 pub mod alloc_count;
 pub mod clock;
 pub mod latency;
-pub mod panic;
+pub mod panic_stop;
 pub mod preflight;
 pub mod setup;
 pub mod signals;

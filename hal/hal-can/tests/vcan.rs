@@ -124,7 +124,7 @@ fn a_panic_with_the_drive_enabled_still_stops_it() {
     let r = std::panic::catch_unwind(|| {
         // As the HAL process does: the backtrace (resolved slowly under emulation, longer than
         // the drive's watchdogs when the guest is busy) waits until the drop has stopped the drive.
-        let _stop_first = afc_rt::panic::StopFirst::new();
+        let _stop_first = afc_rt::panic_stop::StopFirst::new();
         let mut s = settings(node, true);
         s.can.consumer_timeout_ms = 30_000;
         s.can.rpdo_deadline_ms = 30_000;

@@ -132,7 +132,7 @@ impl LoopBackend for CanHal {
 
 pub fn run(args: HalArgs) -> Result<()> {
     // Before the backend: a panic unwinds through its drop (the drive's stop) first.
-    let _stop_first = afc_rt::panic::StopFirst::new();
+    let _stop_first = afc_rt::panic_stop::StopFirst::new();
     signals::install();
     let cfg = Config::load(&args.role.config)?;
     let period = cfg.run.sample_period;
