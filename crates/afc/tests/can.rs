@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use afc_report::{Cause, RunSummary};
 use afc_sim::Summary;
+use can_testkit::budget;
 #[cfg(feature = "test-hooks")]
 use hal_can::master::MasterFault;
 use serde_json::Value;
@@ -24,19 +25,9 @@ use common::{afc, pid_of, root, spawn_run, u};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-thread_local! {
-    /// This test's speed (libtest runs each test on a thread of its own), measured by `serial`.
-    static SPEED: can_testkit::Speed = can_testkit::Speed::measure();
-}
-
-/// `nominal` (a budget for the idle test guest) stretched by how fast the machine runs now.
-fn budget(nominal: Duration) -> Duration {
-    SPEED.with(|s| s.budget(nominal))
-}
-
 /// The stretch of this test's budgets, for failure messages.
 fn speed() -> String {
-    SPEED.with(|s| s.describe())
+    can_testkit::this_test().describe()
 }
 
 /// One CAN test at a time (they share vcan0), and only where vcan0 exists: elsewhere a failure
@@ -59,11 +50,7 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 /// and the supervisor's wait for each process (20 s by default) stretched by the test's speed.
 fn test_config(base: &str, name: &str, replace: &[(&str, &str)], extra: &str) -> (PathBuf, PathBuf) {
     let ready = budget(Duration::from_secs(20)).as_secs_f64();
-    let extra = if extra.contains("[supervisor]") {
-        extra.replacen("[supervisor]", &format!("[supervisor]\nready_timeout = {ready}"), 1)
-    } else {
-        format!("{extra}\n[supervisor]\nready_timeout = {ready}\n")
-    };
+    let extra = format!("{extra}\n[supervisor]\nready_timeout = {ready}\n");
     // The master's waits for the drive's answers too (500 ms, 5 s and 2 s by default).
     let can = format!(
         "[can]\nsdo_timeout = {}\nboot_timeout = {}\nenable_timeout = {}\n",
@@ -476,9 +463,9 @@ fn error_frames_are_decoded_counted_and_bus_off_stops_the_drive() {
     });
     // Wait until the HAL has activated the drive (its preflight report is printed before).
     let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
-    let t = Instant::now();
+    let (t, wait) = (Instant::now(), budget(Duration::from_secs(60)));
     let mut enabled = false;
-    while t.elapsed() < budget(Duration::from_secs(60)) && !enabled {
+    while t.elapsed() < wait && !enabled {
         if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100))
             && id == 0x180 + N
             && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27
@@ -531,9 +518,9 @@ fn a_killed_hal_leaves_the_drive_to_fault_by_itself() {
     let run = spawn_run(&cfg, &out, &["--lockstep", "--duration", "600"], &[]);
     // Once the drive is enabled, kill the HAL without a chance to stop the drive.
     let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
-    let t = Instant::now();
+    let (t, wait) = (Instant::now(), budget(Duration::from_secs(60)));
     let mut enabled = false;
-    while t.elapsed() < budget(Duration::from_secs(60)) && !enabled {
+    while t.elapsed() < wait && !enabled {
         if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(100)) {
             enabled = id == 0x180 + N && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27;
         }

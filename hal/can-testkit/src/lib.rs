@@ -13,7 +13,6 @@
 //! host's busybox-static in the chroot), so it does not depend on how this project was built.
 
 use std::process::{Command, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 /// The calibration workload: a shell loop of this many iterations.
@@ -41,17 +40,10 @@ pub struct Speed {
 }
 
 impl Speed {
-    /// Measures now (once per call: call it when a test starts) and reads the boot's figure.
+    /// Measures now (once per call; [`this_test`] keeps one per test) and reads the boot's figure.
     pub fn measure() -> Speed {
         let boot_ms = std::env::var("AFC_GUEST_CALIBRATION_MS").ok().and_then(|v| v.trim().parse::<f64>().ok());
         Speed { boot_ms: boot_ms.filter(|v| v.is_finite() && *v > 0.0), now_ms: workload_ms() }
-    }
-
-    /// The measurement of the process's first call, kept: for helpers that have no test start of
-    /// their own.
-    pub fn first() -> Speed {
-        static FIRST: OnceLock<Speed> = OnceLock::new();
-        *FIRST.get_or_init(Speed::measure)
     }
 
     /// The factor every nominal budget is multiplied by: the slower of boot and now against
@@ -66,11 +58,6 @@ impl Speed {
         nominal.mul_f64(self.factor())
     }
 
-    /// `nominal` in seconds, stretched, for a config key.
-    pub fn budget_s(&self, nominal_s: f64) -> f64 {
-        nominal_s * self.factor()
-    }
-
     /// For a failure message: "budgets x1.30 (calibration 520 ms now, 410 ms at boot, idle guest
     /// 400 ms, cap x4)".
     pub fn describe(&self) -> String {
@@ -82,6 +69,22 @@ impl Speed {
             ms(self.boot_ms)
         )
     }
+}
+
+thread_local! {
+    /// The running test's speed: libtest runs each test on a thread of its own, so this is
+    /// measured once per test, at its first use.
+    static THIS_TEST: Speed = Speed::measure();
+}
+
+/// The running test's [`Speed`] (measured at the first call on its thread).
+pub fn this_test() -> Speed {
+    THIS_TEST.with(|s| *s)
+}
+
+/// `nominal` (a budget for the idle guest) stretched by the running test's [`Speed`].
+pub fn budget(nominal: Duration) -> Duration {
+    this_test().budget(nominal)
 }
 
 /// The workload's wall time now (ms), or `None` where busybox is missing.

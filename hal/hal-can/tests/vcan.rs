@@ -66,7 +66,11 @@ fn an_sdo_upload_is_answered_across_the_bus() {
         {
             break Sdo::decode(&data[..len], true).unwrap();
         }
-        assert!(t.elapsed() < common::budget(Duration::from_secs(10)), "no request ({})", common::speed().describe());
+        assert!(
+            t.elapsed() < common::budget(Duration::from_secs(10)),
+            "no request ({})",
+            can_testkit::this_test().describe()
+        );
     };
     assert_eq!(req, Sdo::Upload { index: 0x6061, sub: 0 });
     server
@@ -78,7 +82,11 @@ fn an_sdo_upload_is_answered_across_the_bus() {
         {
             break Sdo::decode(&data[..len], false).unwrap();
         }
-        assert!(t.elapsed() < common::budget(Duration::from_secs(10)), "no answer ({})", common::speed().describe());
+        assert!(
+            t.elapsed() < common::budget(Duration::from_secs(10)),
+            "no answer ({})",
+            can_testkit::this_test().describe()
+        );
     };
     assert_eq!(answer, Sdo::UploadOk { index: 0x6061, sub: 0, value: 10, len: 1 });
 }

@@ -7,33 +7,19 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use can_testkit::Speed;
 use hal_can::bus::{Bus, Received};
 use hal_can::master::MasterSettings;
 use hal_can::vdrive::{DriveReport, DriveSettings, VirtualDrive};
 use hal_can::{CanSettings, Sdo, Units, cob};
 use plant::{PlantModel, Servo, ServoParams};
 
-thread_local! {
-    /// This test's speed (libtest runs each test on a thread of its own): measured at its first use.
-    static SPEED: Speed = Speed::measure();
-}
+pub use can_testkit::budget;
 
-/// How fast the machine runs now, measured when the test starts: every timeout of the settings
-/// below is a nominal budget for the idle guest, stretched by it.
-pub fn speed() -> Speed {
-    SPEED.with(|s| *s)
-}
-
-/// `nominal` stretched by this test's [`speed`].
-pub fn budget(nominal: Duration) -> Duration {
-    speed().budget(nominal)
-}
-
-/// Fails, saying how to get it, where vcan0 is not available; measures the test's [`speed`] and
-/// prints it (libtest shows it with a failure).
+/// Fails, saying how to get it, where vcan0 is not available; measures the test's speed (every
+/// timeout of the settings below is a budget for the idle guest, stretched by it) and prints it
+/// (libtest shows it with a failure).
 pub fn need_vcan0() {
-    println!("{}", speed().describe());
+    println!("{}", can_testkit::this_test().describe());
     if let Err(e) = Bus::open_all("vcan0") {
         panic!(
             "vcan0 is not available ({e}), and these tests need it. tools/test runs them where it exists: \
@@ -69,7 +55,7 @@ pub fn can_settings(node: u8) -> CanSettings {
     }
 }
 
-/// A drive watchdog of `nominal` ms, stretched by this test's [`speed`] (within 16 bits).
+/// A drive watchdog of `nominal` ms, stretched by this test's speed (within 16 bits).
 fn budget_ms(nominal: u16) -> u16 {
     budget(Duration::from_millis(nominal.into())).as_millis().min(u16::MAX.into()) as u16
 }
