@@ -465,8 +465,8 @@ impl VirtualDrive {
         };
         take((self.od.get(0x1017, 0) > 0).then_some(self.next_heartbeat));
         take(self.wire.next_due());
-        // The checks in `supervise` trip strictly after their time: one millisecond past it.
-        let past = Duration::from_millis(1);
+        // The checks in `supervise` trip strictly after their time: just past it.
+        let past = Duration::from_micros(1);
         let consumer = self.od.get(0x1016, 1) & 0xFFFF;
         if consumer != 0 && !self.consumer_tripped {
             take(self.consumer_seen.map(|t| t + Duration::from_millis(consumer as u64) + past));
@@ -479,17 +479,22 @@ impl VirtualDrive {
         if deadline > 0 && self.nmt == 0x05 && !self.rpdo_tripped {
             take(self.last_rpdo.map(|t| t + Duration::from_millis(deadline as u64) + past));
         }
+        // Only timers whose TPDO can go out: one that cannot (pre-operational, stopped, COB-ID
+        // invalid) keeps its expired time until it can, and would otherwise be due forever.
         for i in 0..PDOS {
-            if self.od.get(0x1800 + i, 2) >= 254 && self.od.get(0x1800 + i, 5) > 0 {
+            if self.od.get(0x1800 + i, 2) >= 254 && self.od.get(0x1800 + i, 5) > 0 && self.tpdo_may_send(i) {
                 take(Some(self.tpdo_event[i as usize]));
             }
         }
-        take(self.mode_pending.map(|(_, t)| t));
+        // The drive's own cycle runs (in `supervise`) once SYNC has been quiet for two periods,
+        // a period after the last: a pending mode switch is shown there or at the next SYNC.
+        let period = Duration::from_micros(self.od.get(0x1006, 0).max(1000) as u64);
+        let quiet_from = self.last_sync.map_or(now, |t| t + 2 * period + past);
+        let own_cycle = quiet_from.max(self.last_tick + period);
         if self.psm.in_transition() {
-            let period = Duration::from_micros(self.od.get(0x1006, 0).max(1000) as u64);
-            let quiet_from = self.last_sync.map_or(now, |t| t + 2 * period + Duration::from_micros(1));
-            take(Some(quiet_from.max(self.last_tick + period)));
+            take(Some(own_cycle));
         }
+        take(self.mode_pending.map(|(_, t)| t.max(own_cycle)));
         at
     }
 
@@ -648,7 +653,6 @@ impl VirtualDrive {
             self.rpdo_tripped = true;
             self.connection_lost(Emcy::RPDO_TIMEOUT, now.duration_since(last).as_secs_f64() * 1e3, false);
         }
-        self.event_tpdos(now);
         // Without SYNC for longer than a cycle, the drive's cycle runs on its own clock.
         let period = Duration::from_micros(self.od.get(0x1006, 0).max(1000) as u64);
         let quiet = self.last_sync.is_none_or(|t| now.duration_since(t) > 2 * period);
@@ -664,6 +668,8 @@ impl VirtualDrive {
             self.tick(halted);
             self.refresh_status();
         }
+        // After the drive's own cycle: what it changed goes out in this wake, not the next.
+        self.event_tpdos(now);
     }
 
     /// TPDOs of type 254/255: when their data changed, or when the event timer 0x1800:5 expired.
@@ -673,17 +679,7 @@ impl VirtualDrive {
                 continue;
             }
             let timer = self.od.get(0x1800 + i, 5);
-            let (buf, len) = {
-                let mut b = [0u8; 8];
-                let mut at = 0;
-                for (index, sub, bits) in self.od.mapping(0x1A00 + i) {
-                    let nb = (bits as usize / 8).min(8 - at);
-                    b[at..at + nb].copy_from_slice(&self.od.get(index, sub).to_le_bytes()[..nb]);
-                    at += nb;
-                }
-                (b, at)
-            };
-            let changed = self.tpdo_last[i as usize] != Some((buf, len));
+            let changed = self.tpdo_last[i as usize] != Some(self.tpdo_data(i));
             let expired = timer > 0 && now >= self.tpdo_event[i as usize];
             if (changed || expired) && self.send_tpdo(i, false) && timer > 0 {
                 self.tpdo_event[i as usize] = now + Duration::from_millis(timer as u64);

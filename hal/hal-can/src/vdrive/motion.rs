@@ -163,7 +163,7 @@ impl VirtualDrive {
     }
 
     /// The mapped data of TPDO `i`.
-    fn tpdo_data(&self, i: u16) -> ([u8; 8], usize) {
+    pub(super) fn tpdo_data(&self, i: u16) -> ([u8; 8], usize) {
         let mut buf = [0u8; 8];
         let mut at = 0;
         for (index, sub, bits) in self.od.mapping(0x1A00 + i) {
@@ -174,13 +174,18 @@ impl VirtualDrive {
         (buf, at)
     }
 
+    /// Whether TPDO `i` can go out: the node operational and its COB-ID valid (bit 31 clear).
+    pub(super) fn tpdo_may_send(&self, i: u16) -> bool {
+        self.nmt == 0x05 && self.od.get(0x1800 + i, 1) & 0x8000_0000 == 0
+    }
+
     /// Sends TPDO `i` (if enabled and the node is operational): at once, or, as an answer to
     /// the last SYNC, after its modelled wire time.
     pub(super) fn send_tpdo(&mut self, i: u16, answer: bool) -> bool {
-        let c = self.od.get(0x1800 + i, 1);
-        if self.nmt != 0x05 || c & 0x8000_0000 != 0 {
+        if !self.tpdo_may_send(i) {
             return false;
         }
+        let c = self.od.get(0x1800 + i, 1);
         let (buf, len) = self.tpdo_data(i);
         if answer && self.early == 0 {
             self.wire.answer(self.sync_done, c & 0x7FF, &buf[..len]);
