@@ -9,8 +9,10 @@
 //! later counts; the larger of the two is used, never less than 1 and never more than [`CAP`], so
 //! a real hang still fails. Every budget's failure message names the factor ([`Speed::describe`]).
 //!
-//! The workload is the shell's own loop (`busybox sh`, from the initramfs at boot and from the
-//! host's busybox-static in the chroot), so it does not depend on how this project was built.
+//! The workload is a start of `/bin/busybox` (the host's busybox-static, seen by the guest's
+//! chroot) running the shell's own loop, timed from outside, at the boot as in each test: it does
+//! not depend on how this project was built, and it counts a process start, which the guest's
+//! file system and emulation slow down as they slow the stack's processes.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -19,9 +21,8 @@ use std::time::{Duration, Instant};
 pub const ITERATIONS: u32 = 5000;
 
 /// What [`ITERATIONS`] take in the idle guest of `tools/vcan-run` on this project's 2-vCPU
-/// development VM (qemu TCG, 2 vCPUs, multi-threaded), median of its boots: the speed every
-/// nominal budget of the CAN tests is written for (340 ms at the boot, 335-400 ms in the chroot,
-/// where a process start adds to it; measured 2026-12-22).
+/// development VM (qemu TCG, 2 vCPUs, multi-threaded), idle: the speed every
+/// nominal budget of the CAN tests is written for (335-506 ms, measured 2026-12-22).
 pub const REFERENCE_MS: f64 = 400.0;
 
 /// The largest factor a budget is stretched by: a wait four times its nominal budget is a hang.
