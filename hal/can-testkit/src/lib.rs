@@ -21,9 +21,10 @@ use std::time::{Duration, Instant};
 pub const ITERATIONS: u32 = 5000;
 
 /// What [`ITERATIONS`] take in the idle guest of `tools/vcan-run` on this project's 2-vCPU
-/// development VM (qemu TCG, 2 vCPUs, multi-threaded), idle: the speed every
-/// nominal budget of the CAN tests is written for (335-506 ms, measured 2026-12-22).
-pub const REFERENCE_MS: f64 = 400.0;
+/// development VM (qemu TCG, 2 vCPUs, multi-threaded), idle: the speed every nominal budget of
+/// the CAN tests is written for. Measured 2026-12-22: 100-160 ms at four idle boots; 436 ms
+/// with a whole test run beside the guest; 335-506 ms in an earlier session's boots.
+pub const REFERENCE_MS: f64 = 150.0;
 
 /// The largest factor a budget is stretched by: a wait four times its nominal budget is a hang.
 pub const CAP: f64 = 4.0;
@@ -59,8 +60,8 @@ impl Speed {
         nominal.mul_f64(self.factor())
     }
 
-    /// For a failure message: "budgets x1.30 (calibration 520 ms now, 410 ms at boot, idle guest
-    /// 400 ms, cap x4)".
+    /// For a failure message: "budgets x1.30 (calibration 195 ms now, 160 ms at boot, idle guest
+    /// 150 ms, cap x4)".
     pub fn describe(&self) -> String {
         let ms = |v: Option<f64>| v.map_or_else(|| "not measured".to_string(), |v| format!("{v:.0} ms"));
         format!(
@@ -109,13 +110,14 @@ mod tests {
     #[test]
     fn the_factor_is_the_slower_measurement_within_its_bounds() {
         let s = |boot_ms, now_ms| Speed { boot_ms, now_ms };
+        let r = REFERENCE_MS;
         assert_eq!(s(None, None).factor(), 1.0, "nothing measured: nominal");
-        assert_eq!(s(Some(200.0), Some(30.0)).factor(), 1.0, "faster than the idle guest: never below nominal");
-        assert_eq!(s(Some(600.0), Some(400.0)).factor(), 1.5, "the boot's, slower");
-        assert_eq!(s(Some(400.0), Some(800.0)).factor(), 2.0, "load that began after the boot counts");
-        assert_eq!(s(None, Some(1e6)).factor(), CAP, "a stall does not stretch a budget without bound");
-        assert_eq!(s(Some(800.0), None).budget(Duration::from_secs(10)), Duration::from_secs(20));
-        assert!(s(Some(800.0), None).describe().contains("x2.00"), "{}", s(Some(800.0), None).describe());
+        assert_eq!(s(Some(0.5 * r), Some(0.1 * r)).factor(), 1.0, "faster than the idle guest: never below nominal");
+        assert_eq!(s(Some(1.5 * r), Some(r)).factor(), 1.5, "the boot's, slower");
+        assert_eq!(s(Some(r), Some(2.0 * r)).factor(), 2.0, "load that began after the boot counts");
+        assert_eq!(s(None, Some(1e6 * r)).factor(), CAP, "a stall does not stretch a budget without bound");
+        assert_eq!(s(Some(2.0 * r), None).budget(Duration::from_secs(10)), Duration::from_secs(20));
+        assert!(s(Some(2.0 * r), None).describe().contains("x2.00"), "{}", s(Some(2.0 * r), None).describe());
     }
 
     #[test]
