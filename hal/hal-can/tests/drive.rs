@@ -661,8 +661,11 @@ fn the_master_boots_python_canopens_local_node_of_each_fit_eds() {
             assert!(v["guard_answers"].as_u64().unwrap() >= 1, "{v}");
             assert_eq!(last(0x1803, 1).map(|c| c & 0x8000_0000), Some(0x8000_0000), "unused PDOs disabled");
         } else {
-            assert_eq!(last(0x1016, 1), Some((127 << 16) | 500), "the consumer armed at activation");
-            assert_eq!(last(0x1400, 5), Some(500), "the RPDO deadline");
+            // The settings' watchdogs (stretched by the test's speed, as every budget here).
+            let c = common::can_settings(n);
+            let (consumer, deadline) = (u64::from(c.consumer_timeout_ms), u64::from(c.rpdo_deadline_ms));
+            assert_eq!(last(0x1016, 1), Some((127 << 16) | consumer), "the consumer armed at activation");
+            assert_eq!(last(0x1400, 5), Some(deadline), "the RPDO deadline");
         }
     }
     let _ = std::fs::remove_file(own);

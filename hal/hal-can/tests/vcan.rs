@@ -218,7 +218,9 @@ fn the_master_drives_a_servo_emulated_by_python_canopen() {
         .filter(|w| w[0] == 0x1016 && w[1] == 1)
         .map(|w| w[2].as_u64().unwrap())
         .collect();
-    assert_eq!(consumer, vec![(127 << 16) | 500, 0], "0x1016:1 writes");
+    // The settings' consumer time (stretched by the test's speed, as every budget here).
+    let time = u64::from(common::can_settings(node).consumer_timeout_ms);
+    assert_eq!(consumer, vec![(127 << 16) | time, 0], "0x1016:1 writes");
     assert_eq!(e["1017:0"], 50);
     assert_eq!(e["1600"], serde_json::json!([0x6040_0010u32, 0x6071_0010u32]));
     assert_eq!(e["1A00"], serde_json::json!([0x6041_0010u32, 0x6064_0020u32, 0x6077_0010u32]));
