@@ -814,10 +814,15 @@ fn check_can_identification(s: &afc_report::identify::IdentifySummary, label: &s
         s.samples_filled,
         s.wall_s
     );
+    let can = s.run.can.as_ref().expect("a CAN report");
+    let behind = s.run.vdrive.as_ref().map(|v| v.answers_behind);
+    eprintln!(
+        "{label}: TPDOs late {}, duplicates {}; the virtual drive's answers held up past the next SYNC {behind:?}",
+        can.counters.late_tpdos, can.counters.rejected_duplicate
+    );
     assert!(j_err < 0.10, "{label}: J {:?} against {VDRIVE_INERTIA}", id.inertia);
     assert_eq!((id.delay.samples, s.backend_delay), (1, 1), "{label}: {:?}", id.delay);
     assert_eq!(s.backend, "can");
-    let can = s.run.can.as_ref().expect("a CAN report");
     assert_eq!(can.first_fault, None, "{label}: {can:?}");
     assert!(s.run.faults.is_empty(), "{label}: {:?}", s.run.faults);
 }

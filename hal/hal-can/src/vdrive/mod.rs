@@ -25,7 +25,10 @@
 //! transport delay, as real drives in cyclic synchronous mode), then sends the TPDOs. A holding
 //! brake keeps the axis still while the drive is not powered and releases one SYNC after
 //! operation enabled. Without SYNC (a dead master), the drive's own cycle runs on its clock: a
-//! quick stop or fault reaction then brakes the motor by itself.
+//! quick stop or fault reaction then brakes the motor by itself. A real drive's answers are on
+//! the wire before the next SYNC; this process, held up (the emulated test guest under load), may
+//! not have sent them by then: they are dropped, not sent after it, where the master would take
+//! them for the next SYNC's (`answers_behind`).
 //!
 //! Test hooks (with the `test-hooks` feature only; manufacturer objects): 0x2001 (u16, write)
 //! faults the drive with that EMCY code; 0x2002 (u32) mutes the TPDOs for that many SYNCs; 0x2003
@@ -194,6 +197,11 @@ pub struct DriveReport {
     /// was free for them.
     #[serde(default)]
     pub answers_expired: u64,
+    /// Answers not sent because this process was held up past the next SYNC (the emulated test
+    /// guest under load): sent then, they would pass for the next SYNC's answer. A real drive
+    /// never falls this far behind; the master sees a missing TPDO.
+    #[serde(default)]
+    pub answers_behind: u64,
     pub sdo_requests: u64,
     pub sdo_aborts: u64,
     /// SDO requests left unanswered in NMT stopped.
@@ -430,6 +438,7 @@ impl VirtualDrive {
         }
         self.report.answers_dropped = self.wire.overruns;
         self.report.answers_expired = self.wire.expired;
+        self.report.answers_behind = self.wire.behind;
     }
 
     /// Runs until `stop` is set; returns what happened.
@@ -440,9 +449,11 @@ impl VirtualDrive {
             let until = self.next_wake(now);
             if let Some(f) = self.bus.recv(until.saturating_duration_since(now))? {
                 self.handle(f);
-                while let Some(f) = self.bus.try_recv()? {
-                    self.handle(f);
-                }
+            }
+            // Also after a timeout: a SYNC that came while this process was held up is seen
+            // before the answers to the one before it go out (see `Wire::drop_overdue`).
+            while let Some(f) = self.bus.try_recv()? {
+                self.handle(f);
             }
             self.flush_wire();
             self.supervise();
@@ -707,7 +718,8 @@ impl VirtualDrive {
         }
         let Received::Data { id, len, data } = f else { return };
         let d = &data[..len];
-        let done = self.wire.seen(Instant::now(), id, d);
+        let now = Instant::now();
+        let done = self.wire.seen(now, id, d);
         let n = self.s.node as u32;
         if id == cob::NMT {
             if len == 2 && (d[1] == 0 || d[1] as u32 == n) {
@@ -715,6 +727,7 @@ impl VirtualDrive {
             }
         } else if id == self.od.get(0x1005, 0) & 0x7FF {
             if self.nmt == 0x05 {
+                self.wire.drop_overdue(now);
                 self.sync_done = done;
                 self.on_sync();
             }

@@ -58,6 +58,9 @@ pub struct Wire {
     /// Synchronous answers dropped because their SYNC's window (0x1007) closed before they could
     /// take the bus (CiA 301: a drive discards them).
     pub expired: u64,
+    /// Answers the model had complete on the wire before a later SYNC arrived, but that this
+    /// process, held up, had not sent yet (see [`Wire::drop_overdue`]).
+    pub behind: u64,
     /// The synchronous window 0x1007 (zero: none), as the drive's dictionary holds it.
     pub window: Duration,
     queued: u64,
@@ -72,6 +75,7 @@ impl Wire {
             queue: [None; QUEUE],
             overruns: 0,
             expired: 0,
+            behind: 0,
             window: Duration::ZERO,
             queued: 0,
         }
@@ -232,6 +236,22 @@ impl Wire {
         Some((q.id, q.data, q.len))
     }
 
+    /// Before a SYNC received at `now` is handled: drops the answers of earlier SYNCs that the
+    /// model had complete on the wire by `now`, but that were not sent because this process was
+    /// held up (the emulated test guest under load). A real drive's answer is on the wire before
+    /// the next SYNC; sent after it, the master could only take it for the next SYNC's answer
+    /// (stale data as fresh). Dropped, it is what the master also meets on a real bus: a missing
+    /// TPDO. Answers still waiting for the modelled bus (a low bit rate) are not touched.
+    pub fn drop_overdue(&mut self, now: Instant) {
+        self.settle(now);
+        for slot in self.queue.iter_mut() {
+            if slot.is_some_and(|q| q.due() <= now) {
+                *slot = None;
+                self.behind += 1;
+            }
+        }
+    }
+
     /// Forgets queued answers (an NMT reset or stop: the drive's transmit queue is cleared).
     pub fn clear(&mut self) {
         self.queue = [None; QUEUE];
@@ -359,5 +379,26 @@ mod tests {
         assert_eq!(w.pop_due(far).map(|f| f.0), Some(0x181));
         assert_eq!(w.pop_due(far), None, "TPDO2 was dropped");
         assert_eq!(w.expired, 1);
+    }
+
+    #[test]
+    fn an_answer_held_up_past_the_next_sync_is_dropped_not_sent_after_it() {
+        // 500 kbit/s, 100 us latency: the answer is complete ~0.2 ms after its SYNC. The
+        // process looks again only when the next SYNC (20 ms later) is already there.
+        let mut w = Wire::new(500_000, Duration::from_micros(100));
+        let sync = Instant::now();
+        w.answer(sync, 0x181, &[1; 4]);
+        let next = sync + Duration::from_millis(25);
+        w.drop_overdue(next);
+        assert_eq!(w.pop_due(next + Duration::from_secs(1)), None, "not sent after the next SYNC");
+        assert_eq!(w.behind, 1);
+        // At 10 kbit/s with 50 ms latency the answer is still waiting for the modelled bus
+        // at the next SYNC: it is the bus's backlog, not the process's, and it stays.
+        let mut w = Wire::new(10_000, Duration::from_millis(50));
+        let sync = Instant::now();
+        w.answer(sync, 0x181, &[2; 4]);
+        w.drop_overdue(sync + Duration::from_millis(20));
+        assert_eq!(w.behind, 0);
+        assert_eq!(w.pop_due(sync + Duration::from_secs(1)).map(|f| f.1[0]), Some(2));
     }
 }
