@@ -9,11 +9,13 @@
 //! - [`latency`]: HdrHistogram latency records, their percentiles and their log files.
 //! - [`panic_stop`]: a panic hook that lets the drops stop the drive before the backtrace is resolved.
 //! - [`alloc_count`]: a global allocator that counts allocations made inside real-time sections.
+//! - [`ring`]: a fixed single-producer, single-consumer ring from the real-time thread to a slower one.
 
 pub mod alloc_count;
 pub mod clock;
 pub mod latency;
 pub mod panic_stop;
 pub mod preflight;
+pub mod ring;
 pub mod setup;
 pub mod signals;

@@ -301,6 +301,14 @@ pub struct CanHal {
     units: Units,
     /// What the drive said about its units at boot.
     factors: DriveFactors,
+    /// Standby ([`CanHal::set_standby`]): activation boots and supervises the drive but leaves it
+    /// off, and resets no fault.
+    standby: bool,
+    /// The last EMCY's eight bytes, as received.
+    last_emcy: Option<[u8; 8]>,
+    /// Since the last activation the drive rebooted, lost or left NMT operational, or left
+    /// operation enabled: by itself, not by this master's command.
+    drive_changed: bool,
 }
 
 /// Takes a decoded TPDO into this cycle's slot, or counts why not: of two in one cycle the later
@@ -431,12 +439,46 @@ impl CanHal {
             bus_warnings,
             units: s.can.units,
             factors: DriveFactors::default(),
+            standby: false,
+            last_emcy: None,
+            drive_changed: false,
             s,
         })
     }
 
     pub fn counters(&self) -> &Counters {
         &self.counters
+    }
+
+    /// Standby: the next activation boots the drive, arms its supervision of this master and runs
+    /// the bus cycle, but walks it only down (to switch-on disabled; a drive in fault stays in
+    /// fault: no reset), and commands are not applied. Off again, the next activation walks it
+    /// up to operation enabled with `can.fault_resets`. What the HAL does until an operator's
+    /// enable (`hal.enable`).
+    pub fn set_standby(&mut self, on: bool) {
+        self.standby = on;
+    }
+
+    /// The drive's last statusword, once a TPDO has shown it.
+    pub fn statusword_seen(&self) -> Option<u16> {
+        self.seen_tpdo.then_some(self.statusword)
+    }
+
+    /// Whether the last TPDO showed the drive in fault (or its fault reaction).
+    pub fn drive_in_fault(&self) -> bool {
+        self.seen_tpdo && matches!(self.state, DriveState::Fault | DriveState::FaultReactionActive)
+    }
+
+    /// Whether, since the last activation, the drive changed state by itself: it rebooted (its
+    /// boot-up message), its heartbeat stopped or left NMT operational, or it left operation
+    /// enabled. Sticky until the next activation succeeds, whichever fault was noted first.
+    pub fn drive_changed(&self) -> bool {
+        self.drive_changed
+    }
+
+    /// The last EMCY's eight bytes, as received (shorter frames padded with zeros).
+    pub fn last_emcy(&self) -> Option<[u8; 8]> {
+        self.last_emcy
     }
     /// Whether the bus's driver echoes SYNC at transmission complete (IFF_ECHO; `None`: unknown),
     /// which decides how precisely late TPDOs are told apart (see [`Counters::late_tpdos`]).
@@ -596,6 +638,11 @@ impl CanHal {
     }
 
     fn note_fault(&mut self, f: MasterFault) {
+        // Sticky, whatever fault came first (a drive that lost its logic power stops its TPDOs
+        // before its boot-up message comes): the drive changed state by itself.
+        if matches!(f, MasterFault::Heartbeat { .. } | MasterFault::DriveState { .. }) {
+            self.drive_changed = true;
+        }
         if self.pending_fault.is_none() {
             self.pending_fault = Some(f);
         }
@@ -656,7 +703,9 @@ impl Hal for CanHal {
                 self.counters.no_echo_cycles
             ));
         }
-        self.life = Lifecycle::Active;
+        // In standby the drive was walked down, not up: the loop runs the bus, applies nothing.
+        self.life = if self.standby { Lifecycle::Stopped } else { Lifecycle::Active };
+        self.drive_changed = false;
         Ok(())
     }
 

@@ -112,17 +112,31 @@ impl CanHal {
         }
         let until = Instant::now() + self.s.can.enable_timeout;
         let (mut resets, mut syncs, mut answered) = (0u32, 0u32, 0u32);
+        // Standby walks down only, and leaves a fault for the operator to acknowledge.
+        let energise = self.s.energise && !self.standby;
         loop {
             let ok = self.sync_cycle();
             syncs += 1;
             if ok {
                 answered += 1;
-                if self.statusword & REMOTE == 0 && self.s.energise {
+                if self.statusword & REMOTE == 0 && energise {
                     return Err(BootError::NotRemote { statusword: self.statusword });
                 }
+                // The walk's last cycle is a complete bus cycle too (SYNC, TPDOs, RPDO): the
+                // loop's first SYNC follows it, and a drive with an RPDO deadline expects one.
                 match self.state {
-                    DriveState::OperationEnabled if self.s.energise => break,
-                    DriveState::SwitchOnDisabled if !self.s.energise => break,
+                    DriveState::OperationEnabled if energise => {
+                        self.send_rpdo(0x000F, 0);
+                        break;
+                    }
+                    DriveState::SwitchOnDisabled if !energise => {
+                        self.send_rpdo(0x0000, 0);
+                        break;
+                    }
+                    DriveState::Fault if self.standby => {
+                        self.send_rpdo(0x0000, 0);
+                        break;
+                    }
                     DriveState::Fault => {
                         if resets >= self.s.can.fault_resets {
                             return Err(BootError::Fault {
@@ -137,7 +151,9 @@ impl CanHal {
                     }
                     DriveState::FaultReactionActive => self.send_rpdo(0x0000, 0),
                     s => {
-                        let cw = if self.s.energise { s.controlword_toward_enabled() } else { 0x0000 };
+                        // Down: by quick stop from operation enabled (the brake engages under control), never
+                        // by disable voltage there.
+                        let cw = if energise { s.controlword_toward_enabled() } else { self.stop_controlword() };
                         self.send_rpdo(cw, 0);
                     }
                 }

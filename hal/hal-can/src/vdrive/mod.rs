@@ -178,6 +178,21 @@ pub struct PowerOff {
     pub velocity: f64,
 }
 
+/// A change of the power state machine's state: the drive's own log, the evidence of what a
+/// master made it do (and when).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// ms since the drive started.
+    pub t_ms: f64,
+    /// SYNCs seen by then.
+    pub syncs: u64,
+    pub from: DriveState,
+    pub to: DriveState,
+}
+
+/// Transitions kept in the report (the first ones; the rest are counted).
+const TRANSITIONS: usize = 4096;
+
 /// What the virtual drive saw and did.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct DriveReport {
@@ -222,6 +237,11 @@ pub struct DriveReport {
     pub guard_requests: u64,
     #[serde(default)]
     pub life_guard_events: u64,
+    /// Every change of the power state (the first 4096; `transitions_dropped` beyond).
+    #[serde(default)]
+    pub transitions: Vec<Transition>,
+    #[serde(default)]
+    pub transitions_dropped: u64,
     pub final_state: String,
     pub final_position: f64,
     pub final_velocity: f64,
@@ -267,6 +287,8 @@ pub struct VirtualDrive {
     /// Whether the cycle that started at the last SYNC moves (brake released).
     moving: bool,
     was_on: bool,
+    /// The state last logged in `report.transitions`.
+    logged_state: DriveState,
     pending: Option<(u16, i16)>,
     /// The RPDO deadline is armed by the first RPDO.
     last_rpdo: Option<Instant>,
@@ -323,6 +345,7 @@ impl VirtualDrive {
             limited: false,
             moving: false,
             was_on: false,
+            logged_state: DriveState::SwitchOnDisabled,
             pending: None,
             last_rpdo: None,
             rpdo_tripped: false,

@@ -135,6 +135,20 @@ impl VirtualDrive {
 
     /// The statusword and the live objects, into the dictionary (read by SDO and mapped by PDOs).
     pub(super) fn refresh_status(&mut self) {
+        if self.psm.state != self.logged_state {
+            let t = super::Transition {
+                t_ms: self.ms(std::time::Instant::now()),
+                syncs: self.report.syncs,
+                from: self.logged_state,
+                to: self.psm.state,
+            };
+            if self.report.transitions.len() < super::TRANSITIONS {
+                self.report.transitions.push(t);
+            } else {
+                self.report.transitions_dropped += 1;
+            }
+            self.logged_state = self.psm.state;
+        }
         let mut sw = self.psm.statusword(self.s.remote);
         let cst = self.od.get(0x6061, 0) as u8 as i8 == super::Mode::CST;
         if self.psm.state == DriveState::QuickStopActive && self.velocity() == 0.0 {
