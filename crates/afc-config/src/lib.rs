@@ -146,7 +146,7 @@ pub use hal_can::settings::AbortConnection;
 pub use hal_can::settings::{PulseCheck, VelocityUnit};
 pub use hal_can::vdrive::QuickStopRamp;
 pub use hal_can::{CanSettings, Units, VDriveSettings};
-pub use raw::{Backend, LogEncoding, Restart, Resume, SafeReaction, Wait};
+pub use raw::{Backend, EnableMode, LogEncoding, Restart, Resume, SafeReaction, Wait};
 
 /// How the runtime's processes run this setup (`afc run`, `afc hal`, `afc controller`,
 /// `afc logger`). Every key has a default, so each simulator config also runs in real time.
@@ -162,6 +162,10 @@ pub struct RuntimeConfig {
     pub max_misses: u32,
     pub safe_reaction: SafeReaction,
     pub resume: Resume,
+    /// When the HAL may energise without an operator's `afc enable`.
+    pub enable: EnableMode,
+    /// `hal.enable = "on_start"` is allowed under systemd (`INVOCATION_ID` set).
+    pub on_start_under_systemd: bool,
     pub command_limit: f64,
     pub measurement_limit: f64,
     /// Lockstep: seconds without a command before the HAL gives up.
@@ -964,6 +968,8 @@ fn validate_runtime(
         max_misses: h.max_misses,
         safe_reaction: h.safe_reaction,
         resume: h.resume,
+        enable: h.enable.unwrap_or(if h.backend == Backend::Sim { EnableMode::OnStart } else { EnableMode::OnRequest }),
+        on_start_under_systemd: h.on_start_under_systemd,
         command_limit: limit("hal.command_limit", h.command_limit)?,
         measurement_limit: limit("hal.measurement_limit", h.measurement_limit)?,
         stall_timeout: h.stall_timeout,
@@ -998,7 +1004,7 @@ fn validate_runtime(
         ramp: e.ramp,
         snapshot: file.snapshot.path.as_ref().map(PathBuf::from),
         snapshot_interval: file.snapshot.interval,
-        limits: validate_limits(&file.limits, path, &can, run)?,
+        limits: validate_limits(&file.limits, path, &can, run, h.backend)?,
         latency: LatencyBudget {
             end_to_end_p99_us: lat.budget_end_to_end_p99_us,
             end_to_end_max_us: lat.budget_end_to_end_max_us,
@@ -1404,9 +1410,26 @@ fn validate_limits(
     path: &Path,
     can: &CanSettings,
     run: &RunConfig,
+    backend: Backend,
 ) -> Result<Option<Limits>, ConfigError> {
     let err = |key: &str, reason: String| ConfigError { file: path.into(), key: key.into(), reason };
-    if l.position_min.is_none() && l.position_max.is_none() && l.max_speed.is_none() {
+    let any = l.position_min.is_some() || l.position_max.is_some() || l.max_speed.is_some();
+    if l.none {
+        if any || l.deceleration.is_some() {
+            return Err(err("limits.none", "is true, but limits are set too: keep one of the two".into()));
+        }
+        return Ok(None);
+    }
+    if !any && backend == Backend::Can {
+        return Err(err(
+            "limits",
+            "a CAN drive moves a real axis: set limits.position_min, limits.position_max and limits.max_speed (with \
+             limits.deceleration, the stop the drive's quick stop achieves; by default can.quick_stop_deceleration), \
+             or say limits.none = true where nothing needs them (a virtual drive, a free-turning wheel)"
+                .into(),
+        ));
+    }
+    if !any {
         if l.deceleration.is_some() {
             return Err(err(
                 "limits.deceleration",

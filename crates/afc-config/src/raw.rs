@@ -239,6 +239,8 @@ pub struct Limits {
     pub position_max: Option<f64>,
     pub max_speed: Option<f64>,
     pub deceleration: Option<f64>,
+    /// Says in so many words that a drive's axis has no limits to keep.
+    pub none: bool,
 }
 
 #[derive(Debug, Deserialize, Default)]
@@ -278,6 +280,16 @@ pub enum SafeReaction {
     QuickStop,
 }
 
+/// When the HAL may energise the plant without an operator's `afc enable` (`hal.enable`).
+#[derive(Debug, Deserialize, serde::Serialize, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum EnableMode {
+    /// Only after `afc enable` (the CAN backend's default).
+    OnRequest,
+    /// At start, when its fault record holds no unacknowledged fault (the simulator's default).
+    OnStart,
+}
+
 #[derive(Debug, Deserialize, Clone, Copy, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
 pub enum Resume {
@@ -304,6 +316,9 @@ pub struct Hal {
     pub max_misses: u32,
     pub safe_reaction: SafeReaction,
     pub resume: Resume,
+    /// `None`: on request on CAN, on start on the simulator.
+    pub enable: Option<EnableMode>,
+    pub on_start_under_systemd: bool,
     pub command_limit: Option<f64>,
     pub measurement_limit: Option<f64>,
     pub stall_timeout: f64,
@@ -318,6 +333,8 @@ impl Default for Hal {
             max_misses: 3,
             safe_reaction: SafeReaction::ZeroTorque,
             resume: Resume::Auto,
+            enable: None,
+            on_start_under_systemd: false,
             command_limit: None,
             measurement_limit: None,
             stall_timeout: 5.0,

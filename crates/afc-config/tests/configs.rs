@@ -185,7 +185,7 @@ fn placements_that_cannot_work_are_named_with_the_fix() {
 #[test]
 fn a_tpdo_allowance_that_one_lost_echo_uses_up_is_warned_of() {
     let can = |n: u32| {
-        let text = format!("{BASE}\n[hal]\nbackend = \"can\"\n[can]\nmax_missing_tpdo = {n}\n");
+        let text = format!("{BASE}\n[hal]\nbackend = \"can\"\n[limits]\nnone = true\n[can]\nmax_missing_tpdo = {n}\n");
         Config::parse(&text, Path::new("c.toml")).unwrap_or_else(|e| panic!("{e}")).warnings
     };
     let w = can(1);
@@ -198,7 +198,7 @@ fn a_tpdo_allowance_that_one_lost_echo_uses_up_is_warned_of() {
 
 #[test]
 fn hold_is_refused_for_a_real_drive_and_limits_are_checked() {
-    let can = format!("{BASE}\n[hal]\nbackend = \"can\"\nsafe_reaction = \"hold\"\n");
+    let can = format!("{BASE}\n[hal]\nbackend = \"can\"\nsafe_reaction = \"hold\"\n[limits]\nnone = true\n");
     let e = Config::parse(&can, Path::new("c.toml")).unwrap_err();
     assert_eq!(e.key, "hal.safe_reaction", "{e}");
     assert!(e.reason.contains("quick_stop"), "{e}");
@@ -212,6 +212,20 @@ fn hold_is_refused_for_a_real_drive_and_limits_are_checked() {
     assert_eq!(l.position_min, f64::NEG_INFINITY);
     // 1.0 rad at 2 rad/s over one period of reaction, braking at 50 rad/s^2: 1.0 + 0.002 + 0.04.
     assert!((l.predicted_stop(1.0, 2.0) - 1.042).abs() < 1e-12, "{}", l.predicted_stop(1.0, 2.0));
+}
+
+#[test]
+fn a_can_config_has_limits_or_says_it_has_none() {
+    let parse = |extra: &str| Config::parse(&format!("{BASE}\n[hal]\nbackend = \"can\"\n{extra}"), Path::new("c.toml"));
+    let e = parse("").unwrap_err();
+    assert_eq!(e.key, "limits", "{e}");
+    assert!(e.reason.contains("limits.none = true") && e.reason.contains("limits.position_min"), "{e}");
+    assert!(parse("[limits]\nnone = true\n").unwrap().runtime.limits.is_none());
+    let l = parse("[limits]\nposition_min = -1.0\nposition_max = 1.0\nmax_speed = 3.0\n").unwrap().runtime.limits;
+    assert_eq!(l.map(|l| (l.position_min, l.position_max, l.max_speed)), Some((-1.0, 1.0, 3.0)));
+    assert_eq!(parse("[limits]\nnone = true\nmax_speed = 3.0\n").unwrap_err().key, "limits.none");
+    // The simulator needs neither.
+    assert!(Config::parse(BASE, Path::new("s.toml")).unwrap().runtime.limits.is_none());
 }
 
 #[test]
@@ -290,7 +304,7 @@ fn malformed_identify_keys_give_clear_errors() {
             "limits.max_speed",
         ),
         (
-            format!("[hal]\nbackend = \"can\"\n[identify]\nmax_delay = 0\n{limits}"),
+            format!("[hal]\nbackend = \"can\"\n[limits]\nnone = true\n[identify]\nmax_delay = 0\n{limits}"),
             "identify.max_delay",
             "backend's own delay",
         ),

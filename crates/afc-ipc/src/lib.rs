@@ -63,6 +63,11 @@ pub mod command_flags {
     /// The command comes from the identification experiment (`afc identify`), not the AFCMAC:
     /// its internals (u_fcmac, e, ...) are zero, and [`PHASE_MASK`] holds the experiment's phase.
     pub const IDENTIFY: u32 = 1 << 30;
+    /// The answer to a state the HAL published while not applying commands (in its safe state,
+    /// or not yet enabled): the controller did not step (no adaptation on a plant that is not
+    /// driven, which would wind its estimates up), `u` is 0, and its next step starts afresh as
+    /// after a gap. Replay makes the same answer to the same command.
+    pub const DISENGAGED: u32 = 1 << 29;
     /// With [`IDENTIFY`]: `afc_ident::Phase::code` of the experiment's phase at this sample.
     pub const PHASE_MASK: u32 = 0xF << PHASE_SHIFT;
     pub const PHASE_SHIFT: u32 = 16;
@@ -395,6 +400,97 @@ impl SetResponse {
         }
         r.reason[..end].copy_from_slice(&reason.as_bytes()[..end]);
         r
+    }
+}
+
+/// [`GateRequest::kind`] values.
+pub mod gate_kind {
+    /// `afc enable`: energise (or re-arm) the plant.
+    pub const ENABLE: u32 = 1;
+    /// `afc ack`: acknowledge the recorded faults up to [`super::GateRequest::seq`].
+    pub const ACK: u32 = 2;
+    /// `afc enable --status`: only the gate's state.
+    pub const STATUS: u32 = 3;
+}
+
+/// A request of the HAL's enable gate (`afc/D/gate`, request-response), served by the HAL.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
+#[type_name("afc::GateRequest")]
+#[repr(C)]
+pub struct GateRequest {
+    pub version: u32,
+    /// The requesting process's effective uid, as it states it (as [`SetRequest::uid`]).
+    pub uid: u32,
+    /// [`gate_kind`].
+    pub kind: u32,
+    pub _reserved: u32,
+    /// The fault an ack names (its entry number in the fault record).
+    pub seq: u64,
+    /// CLOCK_REALTIME ns after which the sender no longer waits for the answer: a request served
+    /// later is refused (0: none).
+    pub deadline_unix_ns: u64,
+}
+
+/// [`GateResponse::status`] values.
+pub mod gate_status {
+    pub const ACCEPTED: u32 = 0;
+    pub const REFUSED: u32 = 1;
+}
+
+/// [`GateResponse::state`] values.
+pub mod gate_state {
+    pub const ARMED: u32 = 0;
+    pub const DISABLED: u32 = 1;
+    pub const UNACKNOWLEDGED: u32 = 2;
+}
+
+/// The gate's answer: accepted or refused (with the reason), and its state after the request.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("afc::GateResponse")]
+#[repr(C)]
+pub struct GateResponse {
+    pub version: u32,
+    /// [`gate_status`].
+    pub status: u32,
+    /// [`gate_state`].
+    pub state: u32,
+    /// Unacknowledged faults.
+    pub pending: u32,
+    /// The newest unacknowledged fault's entry number (0: none).
+    pub newest: u64,
+    /// What was done or why not, UTF-8, NUL-padded.
+    pub reason: [u8; REASON_BYTES],
+}
+
+impl Default for GateResponse {
+    fn default() -> Self {
+        GateResponse {
+            version: PROTOCOL_VERSION,
+            status: 0,
+            state: 0,
+            pending: 0,
+            newest: 0,
+            reason: [0; REASON_BYTES],
+        }
+    }
+}
+
+impl GateResponse {
+    /// The text as a string.
+    pub fn reason(&self) -> String {
+        let end = self.reason.iter().position(|b| *b == 0).unwrap_or(REASON_BYTES);
+        String::from_utf8_lossy(&self.reason[..end]).into_owned()
+    }
+
+    /// Sets the text, cut to fit at a character boundary.
+    pub fn with_reason(mut self, text: &str) -> GateResponse {
+        let mut end = text.len().min(REASON_BYTES);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.reason = [0; REASON_BYTES];
+        self.reason[..end].copy_from_slice(&text.as_bytes()[..end]);
+        self
     }
 }
 
@@ -1069,32 +1165,67 @@ pub fn open_live_services(node: &Node<ipc::Service>, deployment: &str) -> Result
 
 /// The deployment's tuning service (`afc/<deployment>/tune`, request-response): the controller
 /// serves it, `afc set` asks it.
-pub type TuneService =
-    iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, SetRequest, (), SetResponse, ()>;
+pub type TuneService = RequestResponse<SetRequest, SetResponse>;
+
+/// A request-response service's port factory.
+pub type RequestResponse<Req, Resp> =
+    iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, Req, (), Resp, ()>;
+
+/// A request-response service of the deployment (`afc/<deployment>/<what>`): one server, a few
+/// clients. `create`: open or create it; otherwise only open it (`None` where it does not exist).
+fn request_response<Req, Resp>(
+    node: &Node<ipc::Service>,
+    deployment: &str,
+    what: &str,
+    create: bool,
+) -> Result<Option<RequestResponse<Req, Resp>>, IpcError>
+where
+    Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+    Resp: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    let name = service_name(deployment, what);
+    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
+    let builder = node.service_builder(&sname).request_response::<Req, Resp>();
+    if create {
+        return builder
+            .max_clients(4)
+            .max_servers(1)
+            .max_nodes(16)
+            .open_or_create()
+            .map(Some)
+            .map_err(|e| ioerr(format!("opening service {name}"), e));
+    }
+    match builder.open() {
+        Ok(s) => Ok(Some(s)),
+        Err(iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist) => Ok(None),
+        Err(e) => Err(ioerr(format!("opening service {name}"), e)),
+    }
+}
 
 /// Opens (or creates) the deployment's tuning service.
 pub fn open_tuning(node: &Node<ipc::Service>, deployment: &str) -> Result<TuneService, IpcError> {
-    let name = service_name(deployment, "tune");
-    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
-    node.service_builder(&sname)
-        .request_response::<SetRequest, SetResponse>()
-        .max_clients(4)
-        .max_servers(1)
-        .max_nodes(16)
-        .open_or_create()
-        .map_err(|e| ioerr(format!("opening service {name}"), e))
+    request_response(node, deployment, "tune", true).map(|s| s.expect("created"))
 }
 
 /// Opens the deployment's tuning service if it exists (never creates it): `None` where no
 /// controller of this user serves it.
 pub fn open_existing_tuning(node: &Node<ipc::Service>, deployment: &str) -> Result<Option<TuneService>, IpcError> {
-    let name = service_name(deployment, "tune");
-    let sname: ServiceName = name.as_str().try_into().map_err(|e| ioerr(format!("service name {name}"), e))?;
-    match node.service_builder(&sname).request_response::<SetRequest, SetResponse>().open() {
-        Ok(s) => Ok(Some(s)),
-        Err(iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist) => Ok(None),
-        Err(e) => Err(ioerr(format!("opening service {name}"), e)),
-    }
+    request_response(node, deployment, "tune", false)
+}
+
+/// The HAL's enable gate (`afc/<deployment>/gate`, request-response): the HAL serves it,
+/// `afc enable` and `afc ack` ask it.
+pub type GateService = RequestResponse<GateRequest, GateResponse>;
+
+/// Opens (or creates) the deployment's gate service.
+pub fn open_gate(node: &Node<ipc::Service>, deployment: &str) -> Result<GateService, IpcError> {
+    request_response(node, deployment, "gate", true).map(|s| s.expect("created"))
+}
+
+/// Opens the deployment's gate service if it exists (never creates it): `None` where no HAL of
+/// this user serves it.
+pub fn open_existing_gate(node: &Node<ipc::Service>, deployment: &str) -> Result<Option<GateService>, IpcError> {
+    request_response(node, deployment, "gate", false)
 }
 
 /// The effective uid of this process (as [`iceoryx_config`] uses it).

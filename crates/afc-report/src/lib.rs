@@ -110,6 +110,28 @@ pub struct CanReport {
     pub hardware_timestamps: bool,
 }
 
+/// The HAL's enable gate and fault record over a run (`hal.enable`, `afc enable`, `afc ack`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateSummary {
+    /// The record's file (`fault-record.jsonl` in the HAL's directory).
+    pub record: String,
+    /// `hal.enable`.
+    pub enable: String,
+    /// Whether the gate decided (a CAN drive); on the simulator it only records.
+    pub enforced: bool,
+    /// `armed`, `disabled` or `unacknowledged`, and the faults that waited for an ack.
+    pub state_at_start: String,
+    pub pending_at_start: Vec<String>,
+    pub state_at_end: String,
+    pub pending_at_end: Vec<String>,
+    /// Enable and ack requests accepted.
+    pub enables: u64,
+    pub acks: u64,
+    /// Entries that could not be written, and notes of the loop that did not fit its ring.
+    pub write_errors: u64,
+    pub notes_dropped: u64,
+}
+
 /// The HAL's record of a run: every miss, fault and late answer, the tracking figures of the
 /// commands it applied, and its latency histograms' percentiles.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,6 +202,9 @@ pub struct HalReport {
     /// `afc identify`): the loop ended there. `None`: it ended otherwise.
     #[serde(default)]
     pub end_of_run: Option<u64>,
+    /// The enable gate and the fault record.
+    #[serde(default)]
+    pub gate: Option<GateSummary>,
     pub can: Option<CanReport>,
 }
 
@@ -299,6 +324,9 @@ pub struct RunSummary {
     pub loggers: Vec<LoggerReport>,
     pub can: Option<CanReport>,
     pub vdrive: Option<DriveReport>,
+    /// The HAL's enable gate and fault record (its last process's).
+    #[serde(default)]
+    pub hal_gate: Option<GateSummary>,
     pub domain_removed: bool,
     pub shm_left: Vec<String>,
     pub shm_private: bool,

@@ -126,7 +126,28 @@ pub fn report(cfg: &Config) -> String {
             );
         }
     }
-    if cfg.runtime.hal_backend == afc_config::Backend::Can {
+    let rt = &cfg.runtime;
+    match rt.limits {
+        Some(l) => {
+            let _ = writeln!(
+                s,
+                "  limits: position {} .. {} rad, speed {} rad/s, the predicted stop at {} rad/s^2 after {:.4} s",
+                l.position_min, l.position_max, l.max_speed, l.deceleration, l.reaction
+            );
+        }
+        None if rt.hal_backend == afc_config::Backend::Can => {
+            let _ = writeln!(s, "  limits: none (limits.none = true)");
+        }
+        None => {
+            let _ = writeln!(s, "  limits: none");
+        }
+    }
+    if rt.hal_backend == afc_config::Backend::Can {
+        let enable = match rt.enable {
+            afc_config::EnableMode::OnRequest => "on request: the drive stays switch-on disabled until `afc enable`",
+            afc_config::EnableMode::OnStart => "on start, when the fault record is clean (refused under systemd)",
+        };
+        let _ = writeln!(s, "  energising (hal.enable): {enable}");
         bus(&mut s, cfg);
     }
     s

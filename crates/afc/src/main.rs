@@ -130,6 +130,13 @@ enum Command {
     /// Changes a running deployment's reference or adaptive gains at a cycle boundary
     /// (`afc set DEPLOYMENT gamma1=40 reference.amplitude=0.8`); exit status 1 if refused.
     Set(runtime::tune::SetArgs),
+    /// Lets a deployment's HAL energise the plant (`hal.enable = "on_request"`), or re-arms it
+    /// after a safe reaction (`hal.resume = "rearm"`); refused, naming the fault, while a recorded
+    /// fault is unacknowledged. `--status` only prints the gate's state. Exit status 1 if refused.
+    Enable(runtime::enable::EnableArgs),
+    /// Acknowledges a deployment's recorded faults up to the newest, named by its number (`afc
+    /// ack NAME 12`): after its cause is cleared. The plant stays off until `afc enable`.
+    Ack(runtime::enable::AckArgs),
     /// The logger's MCAP files: `afc log stats FILE...`.
     #[command(subcommand)]
     Log(log::LogCommand),
@@ -171,6 +178,16 @@ fn main() -> ExitCode {
         Command::Log(c) => log::run(c),
         Command::Replay(a) => return replay::run(a),
         Command::Set(a) => match runtime::tune::set(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::FAILURE,
+            Err(e) => Err(e),
+        },
+        Command::Enable(a) => match runtime::enable::enable(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::FAILURE,
+            Err(e) => Err(e),
+        },
+        Command::Ack(a) => match runtime::enable::ack(a) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::FAILURE,
             Err(e) => Err(e),

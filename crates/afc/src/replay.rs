@@ -410,7 +410,11 @@ pub fn replay(path: &Path, overrides: &[String], any_build: bool, partial: bool)
             while let Some(ch) = own.next_if(|ch| ch.seq <= c.seq) {
                 law.apply(ch).map_err(|e| anyhow::anyhow!("change {} does not apply: {e:?}", ch.index))?;
             }
-            let r = law.step(c.seq, &c.x);
+            let r = if c.flags & afc_ipc::command_flags::DISENGAGED != 0 {
+                law.hold(c.seq, &c.x)
+            } else {
+                law.step(c.seq, &c.x)
+            };
             compared += 1;
             if compared.is_multiple_of(65536) {
                 progress.update(compared, total);

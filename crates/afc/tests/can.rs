@@ -50,7 +50,11 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 /// and the supervisor's wait for each process (20 s by default) stretched by the test's speed.
 fn test_config(base: &str, name: &str, replace: &[(&str, &str)], extra: &str) -> (PathBuf, PathBuf) {
     let ready = budget(Duration::from_secs(20)).as_secs_f64();
-    let extra = format!("{extra}\n[supervisor]\nready_timeout = {ready}\n");
+    // Into the test's own [supervisor] table where it has one (a table may appear once).
+    let extra = match extra.contains("[supervisor]\n") {
+        true => extra.replace("[supervisor]\n", &format!("[supervisor]\nready_timeout = {ready}\n")),
+        false => format!("{extra}\n[supervisor]\nready_timeout = {ready}\n"),
+    };
     // The master's waits for the drive's answers too (500 ms, 5 s and 2 s by default).
     let can = format!(
         "[can]\nsdo_timeout = {}\nboot_timeout = {}\nenable_timeout = {}\n",
@@ -549,6 +553,31 @@ fn a_killed_hal_leaves_the_drive_to_fault_by_itself() {
 /// A child killed when the test ends, passed or failed: a stray drive would answer the next test.
 struct Reaped(Child);
 
+/// An `afc run` stopped (SIGTERM, then killed) if the test fails before it takes it back.
+struct Stray(Option<Child>);
+
+impl Drop for Stray {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            common::kill(c.id() as i32, libc::SIGTERM);
+            let t = Instant::now();
+            while t.elapsed() < Duration::from_secs(20) && c.try_wait().ok().flatten().is_none() {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let _ = c.kill();
+            // What it said, for the failure's record.
+            if let Ok(o) = c.wait_with_output() {
+                let text = String::from_utf8_lossy(&o.stderr);
+                let lines: Vec<&str> = text.lines().filter(|l| !l.starts_with("  ")).collect();
+                eprintln!(
+                    "afc run (stopped by the failed test) said:\n{}",
+                    lines[lines.len().saturating_sub(40)..].join("\n")
+                );
+            }
+        }
+    }
+}
+
 impl Drop for Reaped {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -688,8 +717,8 @@ fn travel_limits_stop_the_axis_before_it_crosses_them() {
     let (cfg, out) = test_config(
         "vcan-servo-50hz",
         "limits",
-        &[("high = 1.0", "high = 1.5")],
-        "[limits]\nposition_max = 1.0\nposition_min = -1.0\n",
+        &[("high = 1.0", "high = 1.5"), ("\nnone = true", "\nposition_max = 1.0\nposition_min = -1.0\n#")],
+        "",
     );
     let run = finish(spawn_run(&cfg, &out, &["--lockstep", "--duration", "4"], &[]), true);
     let (x, _) = logged(&run);
@@ -859,4 +888,274 @@ fn identify_over_can_in_real_time_at_50_hz_finds_the_virtual_drives_inertia() {
     let (s, _) = identify_over_can(&cfg, &out, &[]);
     check_can_identification(&s, "real time at 50 Hz");
     assert!(!s.lockstep);
+}
+
+// ---- No unexpected start-up ----------------------------------------------------------------------
+
+/// `afc enable|ack DEPLOYMENT ...`: whether it was accepted, and what it printed.
+fn gate(args: &[&str]) -> (bool, String) {
+    let o = afc().args(args).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    (o.status.success(), text)
+}
+
+/// The gate's state and its newest unacknowledged fault (`afc enable --status --json`).
+fn gate_state(d: &str) -> (String, Option<u64>) {
+    let o = afc().args(["enable", d, "--status", "--json"]).output().unwrap();
+    let v: Value = serde_json::from_slice(&o.stdout)
+        .unwrap_or_else(|e| panic!("afc enable --status: {e}: {}", String::from_utf8_lossy(&o.stderr)));
+    (v["state"].as_str().unwrap_or("").to_string(), v["newest"].as_u64())
+}
+
+/// Acknowledges the newest fault and enables: what an operator does after clearing the cause.
+fn ack_and_enable(d: &str) {
+    let (state, newest) = gate_state(d);
+    assert_eq!(state, "unacknowledged");
+    let (ok, text) = gate(&["ack", d, &newest.unwrap().to_string()]);
+    assert!(ok, "afc ack: {text}");
+    let (ok, text) = gate(&["enable", d]);
+    assert!(ok, "afc enable: {text}");
+}
+
+/// The node id of configs/vcan-servo-50hz.toml.
+const SERVO_NODE: u32 = 2;
+
+/// Watches the servo's TPDO1 for `wait`: whether it showed operation enabled. Frames queued on
+/// the socket before the call are dropped first: they tell of before.
+fn enabled_within(bus: &hal_can::bus::Bus, wait: Duration) -> bool {
+    while let Ok(Some(_)) = bus.try_recv() {}
+    let t = Instant::now();
+    while t.elapsed() < wait {
+        if let Ok(Some(hal_can::bus::Received::Data { id, data, .. })) = bus.recv(Duration::from_millis(50))
+            && id == 0x180 + SERVO_NODE
+            && u16::from_le_bytes([data[0], data[1]]) & 0x6F == 0x27
+        {
+            return true;
+        }
+    }
+    false
+}
+
+/// Waits until a process `role` of `cfg` other than `old` runs (restarted), or the budget ends.
+fn restarted(role: &str, cfg: &Path, old: i32) -> i32 {
+    let (t, wait) = (Instant::now(), budget(Duration::from_secs(30)));
+    let needle = format!("\0{role}\0{}\0", cfg.display());
+    while t.elapsed() < wait {
+        for e in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+            if pid != old
+                && let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline"))
+                && format!("\0{}", String::from_utf8_lossy(&cmd)).contains(&needle)
+            {
+                return pid;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!("the {role} was not started again within {wait:?} ({})", speed());
+}
+
+/// The virtual drive's transitions into operation enabled, by its own log.
+fn enables(report: &hal_can::vdrive::DriveReport) -> usize {
+    report.transitions.iter().filter(|t| t.to == hal_can::DriveState::OperationEnabled).count()
+}
+
+#[test]
+fn a_hal_restarted_after_a_kill_or_a_drive_reboot_waits_for_ack_and_enable() {
+    let _g = serial();
+    let name = "restart";
+    let d = format!("c-{name}-{}", std::process::id());
+    // resume = "auto": a drive's own reboot must still wait for the operator.
+    let (cfg, out) = test_config(
+        "vcan-servo-50hz",
+        name,
+        &[("resume = \"rearm\"", "resume = \"auto\"")],
+        "[supervisor]\nrestart_hal = \"on-failure\"\nrestart_delay = 1.0\n",
+    );
+    let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    // Stopped if the test fails: a run left behind would answer the next tests on the bus.
+    let mut run = Stray(Some(spawn_run(&cfg, &out, &["--duration", "600"], &[])));
+    // On start with a clean record (a terminal's run of a virtual drive): energised.
+    assert!(enabled_within(&bus, budget(Duration::from_secs(60))), "never enabled at start ({})", speed());
+    // Running (past its start, which ends once it has energised): then killed.
+    let t = Instant::now();
+    while !gate(&["enable", &d, "--status"]).1.contains("energised") {
+        assert!(t.elapsed() < budget(Duration::from_secs(20)), "the HAL never reported itself energised");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let hal = common::wait_for_pid("hal", &cfg);
+    common::kill(hal, libc::SIGKILL);
+    // afc run starts it again (supervisor.restart_hal); the new HAL boots and supervises the
+    // drive (which faulted on the lost heartbeat) but leaves it off.
+    let hal2 = restarted("hal", &cfg, hal);
+    assert!(!enabled_within(&bus, budget(Duration::from_secs(4))), "the restarted HAL energised the motor by itself");
+    let (ok, text) = gate(&["enable", &d]);
+    assert!(!ok && text.contains("not acknowledged") && text.contains("without a clean stop"), "{text}");
+    assert!(text.contains(&format!("afc ack {d} ")), "the refusal says what to do: {text}");
+    ack_and_enable(&d);
+    assert!(enabled_within(&bus, budget(Duration::from_secs(20))), "not enabled after ack and enable ({})", speed());
+    // The drive reboots by itself (NMT reset node): its boot-up message is a fault of the drive,
+    // which resume = "auto" does not resume.
+    bus.send(0x000, &[0x81, SERVO_NODE as u8]).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(!enabled_within(&bus, budget(Duration::from_secs(4))), "re-enabled after the drive's reboot by itself");
+    let (state, _) = gate_state(&d);
+    assert_eq!(state, "unacknowledged");
+    ack_and_enable(&d);
+    assert!(enabled_within(&bus, budget(Duration::from_secs(20))), "not enabled after the second ack ({})", speed());
+    assert_eq!(common::pid_of("hal", &cfg), Some(hal2), "the same HAL throughout");
+    let run = run.0.take().unwrap();
+    common::kill(run.id() as i32, libc::SIGTERM);
+    let summary = finish(run, true);
+    let v = summary.vdrive.as_ref().expect("the virtual drive's report");
+    // The drive's own log: enabled at the start and after each of the two enables, never else.
+    assert_eq!(enables(v), 3, "{:?}", v.transitions);
+    let g = summary.hal_gate.as_ref().expect("the gate's summary");
+    assert_eq!((g.enables, g.acks), (2, 2), "{g:?}");
+    let record = std::fs::read_to_string(out.join("fault-record.jsonl")).unwrap();
+    assert!(record.lines().any(|l| l.contains("\"kind\":\"acknowledged\"")), "{record}");
+}
+
+/// The roles as systemd's units start them, each on its own (`INVOCATION_ID` set): `afc vdrive`,
+/// `afc logger`, `afc controller`, `afc hal`, and the HAL started again by the test.
+struct Roles {
+    cfg: PathBuf,
+    out: PathBuf,
+    children: Vec<Reaped>,
+}
+
+impl Roles {
+    fn start(&mut self, role: &str, args: &[&str]) -> i32 {
+        let mut c = afc()
+            .arg(role)
+            .arg(&self.cfg)
+            .arg("--out")
+            .arg(&self.out)
+            .args(args)
+            .env("INVOCATION_ID", "0123456789abcdef")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        BufReader::new(c.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        assert!(line.starts_with(&format!("READY {role}")), "{role}: {line:?} ({})", speed());
+        let pid = c.id() as i32;
+        self.children.push(Reaped(c));
+        pid
+    }
+
+    /// Waits for the role process `pid` to end (at most the budget); its exit status.
+    fn wait(&mut self, pid: i32) -> std::process::ExitStatus {
+        let c = self.children.iter_mut().find(|c| c.0.id() as i32 == pid).expect("a role of this test");
+        let t = Instant::now();
+        loop {
+            if let Some(s) = c.0.try_wait().unwrap() {
+                return s;
+            }
+            assert!(t.elapsed() < budget(Duration::from_secs(30)), "pid {pid} did not end ({})", speed());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+#[test]
+fn under_systemd_the_hal_never_energises_without_an_operator_after_a_hang_or_a_limit_stop() {
+    let _g = serial();
+    let name = "units";
+    let d = format!("c-{name}-{}", std::process::id());
+    // The default of a real drive (enable on request), the virtual drive started on its own, and
+    // a travel limit that the reference's step to 1 rad crosses.
+    let (cfg, out) = test_config(
+        "vcan-servo-50hz",
+        name,
+        &[
+            ("enable = \"on_start\"", "# enable: on request"),
+            ("spawn = true", "spawn = false"),
+            ("\nnone = true", "\nposition_max = 0.3\nposition_min = -1.0\n#"),
+        ],
+        "",
+    );
+    std::fs::create_dir_all(&out).unwrap();
+    let mut roles = Roles { cfg: cfg.clone(), out: out.clone(), children: vec![] };
+    let vout = out.with_file_name("vdrive");
+    let mut drive = afc()
+        .args(["vdrive", "--iface", "vcan0", "--node-id", &SERVO_NODE.to_string(), "--out"])
+        .arg(&vout)
+        .arg(&cfg)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(drive.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert!(line.starts_with("READY vdrive"), "{line}");
+    let drive = Reaped(drive);
+    // hal.enable = "on_start" under systemd, without the opt-in: refused before the drive is touched.
+    let on_start = std::fs::read_to_string(&cfg).unwrap().replace("# enable: on request", "enable = \"on_start\"");
+    let cfg_on_start = cfg.with_file_name("on-start.toml");
+    std::fs::write(&cfg_on_start, on_start).unwrap();
+    let o = afc()
+        .arg("hal")
+        .arg(&cfg_on_start)
+        .arg("--out")
+        .arg(out.with_file_name("on-start"))
+        .env("INVOCATION_ID", "0123456789abcdef")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && text.contains("on_start_under_systemd"), "{text}");
+    roles.start("logger", &[]);
+    roles.start("controller", &[]);
+    let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
+    // HAL 1 hangs at cycle 150 (3 s): its loop stops, and systemd's watchdog kills it (SIGABRT).
+    let hal = roles.start("hal", &["--cycles", "0", "--inject-hal-stall", "150:60000"]);
+    assert!(!enabled_within(&bus, budget(Duration::from_secs(2))), "energised on request without a request");
+    let (ok, text) = gate(&["enable", &d, "--claim-uid", "4242"]);
+    assert!(!ok && text.contains("uid 4242"), "another uid: {text}");
+    let (ok, text) = gate(&["enable", &d]);
+    assert!(ok, "{text}");
+    assert!(enabled_within(&bus, budget(Duration::from_secs(20))), "not enabled by afc enable ({})", speed());
+    // The hang: SYNCs stop.
+    let t = Instant::now();
+    let mut last_sync = Instant::now();
+    while t.elapsed() < budget(Duration::from_secs(30)) && last_sync.elapsed() < Duration::from_secs(2) {
+        if let Ok(Some(hal_can::bus::Received::Data { id: 0x080, .. })) = bus.recv(Duration::from_millis(50)) {
+            last_sync = Instant::now();
+        }
+    }
+    assert!(last_sync.elapsed() >= Duration::from_secs(2), "the loop did not hang");
+    common::kill(hal, libc::SIGABRT);
+    assert!(!roles.wait(hal).success());
+    // HAL 2, as systemd restarts it: booted, supervised, off; the refusal names the unclean end.
+    let hal2 = roles.start("hal", &["--cycles", "0"]);
+    assert!(!enabled_within(&bus, budget(Duration::from_secs(3))), "the HAL restarted after the hang energised");
+    let (ok, text) = gate(&["enable", &d]);
+    assert!(!ok && text.contains("without a clean stop"), "{text}");
+    let limit_stops =
+        || std::fs::read_to_string(out.join("fault-record.jsonl")).unwrap().matches("upper_limit").count();
+    let before = limit_stops();
+    ack_and_enable(&d);
+    // Enabled; the reference's step crosses the limit: a latched stop of HAL 2, in the record.
+    let t = Instant::now();
+    while t.elapsed() < budget(Duration::from_secs(40)) && limit_stops() == before {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(limit_stops() > before, "no limit stop recorded by HAL 2");
+    // A clean stop of HAL 2 in its safe state, and HAL 3: the limit stop is still unacknowledged.
+    common::kill(hal2, libc::SIGTERM);
+    roles.wait(hal2);
+    roles.start("hal", &["--cycles", "0"]);
+    let (ok, text) = gate(&["enable", &d]);
+    assert!(!ok && text.contains("upper_limit"), "a recorded limit stop needs an ack: {text}");
+    assert!(!enabled_within(&bus, budget(Duration::from_secs(2))));
+    drop(roles);
+    common::kill(drive.0.id() as i32, libc::SIGTERM);
+    let mut drive = drive;
+    assert!(drive.0.wait().unwrap().success());
+    let v: hal_can::vdrive::DriveReport =
+        serde_json::from_str(&std::fs::read_to_string(vout.join("vdrive-report.json")).unwrap()).unwrap();
+    // Enabled twice, each time after an afc enable: never by a start.
+    assert_eq!(enables(&v), 2, "{:?}", v.transitions);
 }

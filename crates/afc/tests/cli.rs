@@ -279,6 +279,29 @@ fn the_shipped_vdrive_sheet_is_current_and_an_unfit_can_eds_is_refused() {
     assert!(err.contains("can.eds") && err.contains("0x6502"), "{err}");
 }
 
+/// A CAN config moves a real axis: `afc check` refuses one without `[limits]` (or `limits.none =
+/// true`), naming the keys to add, and prints the limits of one that has them.
+#[test]
+fn a_can_config_without_limits_fails_afc_check_with_the_key_to_add() {
+    let dir = scratch("can-no-limits");
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(config("can-servo")).unwrap();
+    let at = text.find("[limits]").expect("configs/can-servo.toml ships with [limits]");
+    let cfg = dir.join("config.toml");
+    std::fs::write(&cfg, &text[..at]).unwrap();
+    let o = afc().arg("check").arg(&cfg).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "accepted without limits");
+    assert!(
+        err.contains("limits") && err.contains("limits.position_min") && err.contains("limits.none = true"),
+        "{err}"
+    );
+    let o = afc().arg("check").arg(config("can-servo")).output().unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(said.contains("limits: position -0.5 .. 1.5 rad") && said.contains("on request"), "{said}");
+}
+
 /// `can.require_pulse_check` gates `afc identify` as it gates `afc run`: the experiment energises
 /// the motor. Refused before any process starts, naming the command that makes the record.
 #[test]

@@ -421,3 +421,26 @@ fn replay_and_set_say_what_is_wrong_with_their_arguments() {
     assert_eq!(code, 1);
     assert!(stderr.contains("deployment name"), "{stderr}");
 }
+
+#[test]
+fn a_tampered_change_list_is_refused_at_the_controllers_start_which_keeps_the_config() {
+    let _g = serial();
+    let (cfg, out, deployment) = test_config("tamper", "");
+    std::fs::create_dir_all(&out).unwrap();
+    // gamma1 (key bit 1) changed to 1e300 (its range is 3..300), and in a second file to 61 (a
+    // step of 31 from 30, its largest step is 30): written by whoever could write the directory.
+    for (gamma1, phrase) in [("1e300", "outside its range"), ("61.0", "largest step")] {
+        let list = format!(
+            r#"[{{"seq":100,"index":0,"keys":1,"session":1,"requester_uid":0,"ref_kind":0,"gamma1":{gamma1},"gamma2":0.05,"sigma1":0.5,"sigma2":0.01,"beta":1,"ref_amplitude":0,"ref_period":0,"t_mono_ns":1,"hal_pid":1}}]"#
+        );
+        std::fs::write(out.join("param-changes.json"), list).unwrap();
+        let (mut controller, said) = start_role("controller", &cfg, &out, &[]);
+        common::kill(controller.id() as i32, libc::SIGTERM);
+        assert!(controller.wait().unwrap().success());
+        let said = said.join().unwrap();
+        assert!(said.contains("refused") && said.contains("line 1") && said.contains(phrase), "{gamma1}: {said}");
+        assert!(said.contains("starting from the config's parameters"), "{said}");
+        assert!(!said.contains("change(s) of the run applied"), "{said}");
+    }
+    let _ = afc_ipc::remove_deployment_domain(&deployment);
+}

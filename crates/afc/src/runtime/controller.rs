@@ -320,7 +320,13 @@ impl Stepper {
             }
         }
         self.first_seq.get_or_insert(k);
-        let mut cmd = self.law.step(k, &s.x);
+        // A HAL that applies nothing (its safe state, or not enabled yet) gets a held answer: no
+        // adaptation on a plant that is not driven.
+        let mut cmd = if s.hal_flags & afc_ipc::hal_flags::SAFE_REACTION != 0 {
+            self.law.hold(k, &s.x)
+        } else {
+            self.law.step(k, &s.x)
+        };
         let compute_ns = now_ns() - t0;
         cmd.index = self.index;
         cmd.session = self.session;
@@ -399,7 +405,7 @@ pub fn run(cargs: ControllerArgs) -> Result<()> {
     let snapshots = Snapshots::start(&cfg, &args.out, &mut law.ctrl);
     // The run's parameter changes so far: a restarted controller rejoins them (applied at the
     // first state, once it is known that they were made under the HAL that sends it).
-    let loaded = tune::load_changes(&args.out)?;
+    let loaded = tune::load_verified(&cfg, &law.ctrl, &args.out);
     let ports = Ports::open(&cfg)?;
     let tuner = tune::Tuner::start(tune::TunerStart {
         cfg: cfg.clone(),

@@ -6,8 +6,14 @@
 //!
 //! Architecture invariant: the cycle loop does not allocate, lock or log. Its records (miss
 //! runs, faults, late answers) are preallocated by the policy; node supervision (iceoryx2's node
-//! list, dead-node clean-up, systemd's watchdog) runs on a separate thread and reaches the loop
-//! through atomics.
+//! list, dead-node clean-up, systemd's watchdog) and the fault record with its enable gate
+//! ([`super::keeper`]) run on a separate thread and reach the loop through atomics and a fixed
+//! ring.
+//!
+//! No unexpected start-up: the plant is energised at the start only when the gate is armed
+//! (`hal.enable = "on_start"` and a clean record); otherwise the backend is activated in standby
+//! (a drive booted and supervised, switch-on disabled, no fault reset) and the loop runs the bus
+//! until an operator's `afc enable` (after `afc ack` for a recorded fault).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -29,6 +35,7 @@ use hal_can::master::CanHal;
 use hal_can::monitor::{Monitor, MonitorResult, MonitorSettings};
 use hal_sim::SimHal;
 
+use super::keeper::{End, Keeper, Note, Shared};
 use super::policy::{Action, Answer, Policy, Wake};
 use super::{RoleArgs, ready, realtime_setup, write_report};
 
@@ -62,7 +69,7 @@ const MAX_RECORDS: usize = 65536;
 const DUE_RING: usize = 4096;
 
 /// What the loop needs of a backend beyond [`Hal`]: its name, flags and part of the report.
-trait LoopBackend: Hal {
+trait LoopBackend: Hal<Error: Send + 'static> {
     const NAME: &'static str;
     /// Bits every state sample of this backend carries.
     const FLAGS: u32;
@@ -81,6 +88,26 @@ trait LoopBackend: Hal {
     /// What activation found worth a warning (a drive lacking optional objects).
     fn warnings(&self) -> Vec<String> {
         Vec::new()
+    }
+    /// Whether an error is the plant itself changing state (a drive that rebooted or left
+    /// operation enabled): then only an operator's ack re-energises it.
+    fn needs_ack(_e: &Self::Error) -> bool {
+        false
+    }
+    /// Standby: the next activation leaves the plant off (see [`CanHal::set_standby`]).
+    fn set_standby(&mut self, _on: bool) {}
+    /// The drive's statusword and last EMCY, for the fault record.
+    fn drive_status(&self) -> (Option<u16>, Option<[u8; 8]>) {
+        (None, None)
+    }
+    /// Whether the drive shows a fault (watched while not energised).
+    fn drive_in_fault(&self) -> bool {
+        false
+    }
+    /// Whether, since the last activation, the plant changed state by itself (a drive that
+    /// rebooted or lost its heartbeat), whatever error came first.
+    fn drive_changed_itself(&self) -> bool {
+        false
     }
 }
 
@@ -127,6 +154,22 @@ impl LoopBackend for CanHal {
     }
     fn warnings(&self) -> Vec<String> {
         self.boot_warnings().to_vec()
+    }
+    fn needs_ack(e: &hal_can::master::CanError) -> bool {
+        use hal_can::master::MasterFault as F;
+        matches!(e, hal_can::master::CanError::Drive(F::DriveState { .. } | F::Heartbeat { .. } | F::Emcy { .. }))
+    }
+    fn set_standby(&mut self, on: bool) {
+        CanHal::set_standby(self, on);
+    }
+    fn drive_status(&self) -> (Option<u16>, Option<[u8; 8]>) {
+        (self.statusword_seen(), self.last_emcy())
+    }
+    fn drive_in_fault(&self) -> bool {
+        CanHal::drive_in_fault(self)
+    }
+    fn drive_changed_itself(&self) -> bool {
+        self.drive_changed()
     }
 }
 
@@ -221,16 +264,19 @@ impl Ports {
     }
 }
 
-/// Node supervision and systemd's watchdog, on their own thread.
-struct Supervisor {
+/// Node supervision and systemd's watchdog on one thread; the keeper of the fault record and the
+/// enable gate on another (its fsyncs must not hold up the watchdog of a healthy loop).
+struct Supervisor<E: Copy + std::fmt::Display + Send + 'static> {
     flags: Arc<AtomicU32>,
     done: Arc<AtomicBool>,
     alive: Arc<AtomicU64>,
     thread: Option<JoinHandle<()>>,
+    keeper: Option<JoinHandle<Keeper<E>>>,
+    summary: Option<afc_report::GateSummary>,
 }
 
-impl Supervisor {
-    fn start(deployment: &str) -> Result<Supervisor> {
+impl<E: Copy + std::fmt::Display + Send + 'static> Supervisor<E> {
+    fn start(deployment: &str, keeper: Keeper<E>) -> Result<Supervisor<E>> {
         let (flags, done, alive) =
             (Arc::new(AtomicU32::new(0)), Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)));
         let thread = {
@@ -239,30 +285,55 @@ impl Supervisor {
                 .name("hal-supervise".into())
                 .spawn(move || supervise(&deployment, &flags, &done, &alive))?
         };
-        Ok(Supervisor { flags, done, alive, thread: Some(thread) })
+        let keeper = {
+            let (done, deployment) = (done.clone(), deployment.to_string());
+            std::thread::Builder::new().name("hal-keeper".into()).spawn(move || {
+                let mut keeper = keeper;
+                keep(&deployment, &done, &mut keeper);
+                keeper
+            })?
+        };
+        Ok(Supervisor { flags, done, alive, thread: Some(thread), keeper: Some(keeper), summary: None })
     }
 
-    fn stop(&mut self) {
+    /// Stops the threads; the keeper writes the session's stop entry (`end`, or, without one, an
+    /// end outside the loop). The gate's summary.
+    fn finish(&mut self, end: Option<End>) -> Option<afc_report::GateSummary> {
         self.done.store(true, Ordering::SeqCst);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+        if let Some(t) = self.keeper.take() {
+            match t.join() {
+                Ok(mut k) => {
+                    if let Some(end) = end {
+                        k.set_end(end);
+                    }
+                    self.summary = Some(k.finish());
+                }
+                Err(_) => eprintln!("afc hal: error: the keeper thread panicked: the stop entry is not written"),
+            }
+        }
+        self.summary.clone()
     }
 }
 
-impl Drop for Supervisor {
+impl<E: Copy + std::fmt::Display + Send + 'static> Drop for Supervisor<E> {
     fn drop(&mut self) {
-        self.stop();
+        self.finish(None);
     }
 }
+
+/// The progress word while the loop activates the backend (a walk of seconds, not a hang).
+const ACTIVATING: u64 = u64::MAX;
 
 /// Every 50 ms: which of the deployment's nodes are alive, clean-up of dead ones, and systemd's
-/// watchdog, fed only while the loop makes progress (or has not started yet).
+/// watchdog, fed only while the loop makes progress (or has not started yet, or activates).
 fn supervise(deployment: &str, flags: &AtomicU32, done: &AtomicBool, alive: &AtomicU64) {
-    let mut last = u64::MAX;
+    let mut last = u64::MAX - 1;
     while !done.load(Ordering::SeqCst) {
         let now = alive.load(Ordering::Relaxed);
-        if now != last || now == 0 {
+        if now != last || now == 0 || now == ACTIVATING {
             super::sd_notify("WATCHDOG=1");
         }
         last = now;
@@ -281,6 +352,32 @@ fn supervise(deployment: &str, flags: &AtomicU32, done: &AtomicBool, alive: &Ato
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// Every 10 ms the keeper: the loop's notes, the gate's requests. The gate service is opened
+/// again every half second until it opens (a killed HAL's server may hold its place until the
+/// supervisor thread cleans the dead node up).
+fn keep<E: Copy + std::fmt::Display>(deployment: &str, done: &AtomicBool, keeper: &mut Keeper<E>) {
+    let mut server = None;
+    let mut warned = false;
+    let mut next_try = std::time::Instant::now();
+    while !done.load(Ordering::SeqCst) {
+        if server.is_none() && std::time::Instant::now() >= next_try {
+            match super::keeper::GateServer::open(deployment) {
+                Ok(s) => server = Some(s),
+                Err(e) => {
+                    if !warned {
+                        eprintln!("afc hal: warning: the gate service (afc enable, afc ack) is not open yet: {e}");
+                        warned = true;
+                    }
+                    next_try = std::time::Instant::now() + Duration::from_millis(500);
+                }
+            }
+        }
+        keeper.serve(server.as_ref());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    keeper.serve(server.as_ref());
 }
 
 /// The loop's latency histograms and the due times of recent cycles (for late answers).
@@ -423,6 +520,16 @@ struct Loop<H: LoopBackend> {
     /// CPU time of the loop's thread while it ran.
     loop_cpu_ns: u64,
     backend_error: Option<H::Error>,
+    /// The keeper's side: the ring the loop hands faults to, the gate's permit.
+    shared: Arc<Shared<H::Error>>,
+    /// A fault of the drive itself is latched (counted once) until a resume.
+    hard_latched: bool,
+    /// Notes the policy could not keep for the keeper (beyond its room between two cycles).
+    notes_lost: u64,
+    /// The supervisor's progress word (the watchdog is fed while it moves, or while activating).
+    alive: Arc<AtomicU64>,
+    /// The gate's summary, once the keeper wrote the stop entry.
+    gate: Option<afc_report::GateSummary>,
     /// The cycle whose command ended the run (`command_flags::END_OF_RUN`).
     end_of_run: Option<u64>,
 }
@@ -438,6 +545,41 @@ impl<H: LoopBackend> Loop<H> {
         self.backend_error.get_or_insert(e);
     }
 
+    /// Hands the policy's new faults to the keeper (no allocation: a fixed ring). `hard`: the
+    /// drive changed state by itself this cycle (`label` names how where no error does); `error`:
+    /// this cycle's backend error. A hard note the ring cannot take is counted, never lost.
+    fn hand_over(&mut self, k: u64, hard: Option<&'static str>, error: Option<H::Error>) {
+        let (statusword, emcy) = self.hal.drive_status();
+        let shared = &self.shared;
+        let mut marked = false;
+        let lost = self.policy.take_new_faults(|fault| {
+            let is_read = fault.cause == afc_report::Cause::BackendError && !marked;
+            let h = hard.is_some() && is_read;
+            marked |= h;
+            let error = if is_read { error } else { None };
+            let label = if h { hard.filter(|l| !l.is_empty()) } else { None };
+            if !shared.ring.push(Note::Fault { fault, hard: h, error, label, statusword, emcy }) && h {
+                shared.hard_lost.fetch_add(1, Ordering::AcqRel);
+            }
+        });
+        self.notes_lost += lost;
+        if let Some(label) = hard
+            && !marked
+        {
+            // No new reaction (already in the safe state, or the read itself succeeded): the
+            // drive's change is recorded all the same.
+            let fault = afc_report::Fault {
+                cycle: k,
+                cause: afc_report::Cause::BackendError,
+                reaction: afc_report::Reaction::None,
+            };
+            let label = Some(label).filter(|l| !l.is_empty());
+            if !shared.ring.push(Note::Fault { fault, hard: true, error, label, statusword, emcy }) {
+                shared.hard_lost.fetch_add(1, Ordering::AcqRel);
+            }
+        }
+    }
+
     fn react(&mut self, r: SafeReaction) {
         let result = match r {
             // Hold: keep the last good command, for a load that gravity pulls.
@@ -450,7 +592,7 @@ impl<H: LoopBackend> Loop<H> {
     }
 
     /// Runs every cycle until the plan's end or a stop request.
-    fn run(&mut self, sup: &Supervisor) {
+    fn run(&mut self, sup: &Supervisor<H::Error>) {
         let mut k = 0u64;
         while k < self.plan.cycles && !signals::stop_requested() {
             let b = self.plan.audit_block;
@@ -501,9 +643,29 @@ impl<H: LoopBackend> Loop<H> {
         if let Err(e) = read {
             self.note_error(e);
         }
-        if let Some(r) = self.policy.on_read(k, read.map(|()| self.m.state()).map_err(|e| e.kind())) {
+        let reacted = self.policy.on_read(k, read.map(|()| self.m.state()).map_err(|e| e.kind()));
+        // The drive changed state by itself (an error that says so, a reboot or a lost heartbeat
+        // whichever fault came first, or a fault shown while not energised): whatever
+        // `hal.resume` says, only an operator's ack and enable re-energise it. Counted once per
+        // episode (until a resume), so each count is one fault to acknowledge.
+        let how = if matches!(read, Err(e) if H::needs_ack(&e)) {
+            Some("")
+        } else if self.hal.drive_changed_itself() {
+            Some("drive_changed_state")
+        } else if self.policy.in_safe() && self.hal.drive_in_fault() {
+            Some("drive_fault")
+        } else {
+            None
+        };
+        let hard = how.filter(|_| !self.hard_latched);
+        if hard.is_some() {
+            self.hard_latched = true;
+            self.policy.hard_fault();
+        }
+        if let Some(r) = reacted {
             self.react(r);
         }
+        self.hand_over(k, hard, read.err());
         let mut flags = self.base_flags | node_flags;
         if !self.policy.measurement_valid() {
             flags |= hal_flags::MEASUREMENT_INVALID;
@@ -547,8 +709,9 @@ impl<H: LoopBackend> Loop<H> {
             None if signals::stop_requested() => Answer::Stopped,
             None => Answer::Missing,
         };
-        let action = self.policy.on_command(k, answer, signals::take_rearm());
+        let action = self.policy.on_command(k, answer, self.shared.permit());
         let end = self.act(k, action, got.as_ref());
+        self.hand_over(k, None, None);
         if matches!(action, Action::Hold(_)) {
             status.hal_flags |= hal_flags::COMMAND_HELD;
         }
@@ -578,7 +741,19 @@ impl<H: LoopBackend> Loop<H> {
         let write = match action {
             Action::Write(u) => u,
             Action::Resume(u) => {
+                // This enable is taken: it does not lapse under the walk.
+                self.shared.taken.store(self.policy.taken_generation(), Ordering::Release);
+                // Out of standby: the activation walks the drive up (with its fault resets). Not a
+                // real-time cycle (SDOs, waits): outside the allocation count, and the watchdog is
+                // told the loop is activating, not hung (the walk ends by its own timeouts).
+                self.hal.set_standby(false);
+                self.alive.store(ACTIVATING, Ordering::Relaxed);
+                alloc_count::leave();
                 let r = self.hal.activate();
+                alloc_count::enter();
+                if r.is_ok() {
+                    self.hard_latched = false;
+                }
                 if let Err(e) = r {
                     self.note_error(e);
                 }
@@ -765,8 +940,27 @@ fn check_start<H: LoopBackend>(hal: &mut H, cfg: &Config) -> Result<()> {
 /// Sets up, activates, runs and reports, for one backend.
 fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()> {
     let plan = Plan::new(cfg, args);
+    let rt = &cfg.runtime;
+    // The gate decides for a drive that this process may energise; the simulator only records.
+    let enforce = H::NAME == "can" && !args.no_energise;
+    if enforce
+        && rt.enable == afc_config::EnableMode::OnStart
+        && !rt.on_start_under_systemd
+        && std::env::var_os("INVOCATION_ID").is_some()
+    {
+        bail!(
+            "refusing hal.enable = \"on_start\" under systemd (INVOCATION_ID is set): a restart of the unit or a \
+             boot of the PC would energise the motor with no operator. Use hal.enable = \"on_request\" and `afc enable \
+             {}`, or, for a test bench or a virtual drive only, set hal.on_start_under_systemd = true",
+            rt.deployment
+        );
+    }
+    let keeper = Keeper::<H::Error>::open(&args.role.out, &rt.deployment, rt.enable, enforce)?;
+    let shared = keeper.shared();
+    let armed = shared.permit().armed;
+    eprintln!("afc hal: {}", keeper.describe());
     let ports = Ports::open(cfg)?;
-    let mut sup = Supervisor::start(&cfg.runtime.deployment)?;
+    let mut sup = Supervisor::start(&rt.deployment, keeper)?;
     ports.wait_for_controller(cfg)?;
     realtime(cfg, plan.lockstep)?;
     // The bus monitor's thread inherits the loop's scheduling, so it keeps up with the bus.
@@ -777,12 +971,16 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
         }
         None => None,
     };
-    check_start(&mut hal, cfg)?;
-    hal.activate().map_err(|e| anyhow::anyhow!("activating the {} backend: {e}", H::NAME))?;
+    let armed = start_plant(&mut hal, cfg, armed, enforce)?;
     for w in hal.warnings() {
         eprintln!("afc hal: warning: {w}");
     }
-    let policy = plan.policy(cfg, hal.may_skip());
+    let mut policy = plan.policy(cfg, hal.may_skip());
+    if armed {
+        shared.ring.push(Note::Energised { cycle: 0 });
+    } else {
+        policy.start_disabled(shared.permit());
+    }
     let clock = LoopClock::starting_in(plan.period_ns, 2_000_000);
     let deadline_timer = if plan.lockstep {
         None
@@ -814,6 +1012,11 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
         loop_cpu_ns: 0,
         backend_error: None,
         end_of_run: None,
+        shared,
+        hard_latched: false,
+        notes_lost: 0,
+        alive: sup.alive.clone(),
+        gate: None,
         hal,
     };
     let started = SystemTime::now();
@@ -826,13 +1029,50 @@ fn serve<H: LoopBackend>(mut hal: H, cfg: &Config, args: &HalArgs) -> Result<()>
     alloc_count::leave();
     let elapsed = Duration::from_nanos(now_ns() - start_mono);
     lp.loop_cpu_ns = afc_rt::clock::thread_cpu_ns() - cpu0;
+    if lp.notes_lost > 0 {
+        eprintln!(
+            "afc hal: warning: {} of the loop's fault notes did not fit between two looks of the keeper",
+            lp.notes_lost
+        );
+    }
     lp.drain_late_answers();
     let _ = lp.hal.safe_stop();
     let _ = lp.hal.deactivate();
     let monitor = monitor.map(|m| m.finish().context("the CAN bus monitor")).transpose()?;
     let can = lp.hal.report(!args.no_energise, monitor.as_ref());
-    sup.stop();
+    let reason = match (signals::stop_signal(), lp.end_of_run) {
+        (Some(sig), _) => format!("signal {sig}"),
+        (None, Some(k)) => format!("the controller ended the run at cycle {k}"),
+        (None, None) => format!("{} cycles done", lp.covered),
+    };
+    lp.gate = sup.finish(Some(End { cycle: lp.covered, reason, in_safe: lp.policy.in_safe() }));
     finish(lp, cfg, args, can, monitor, started, elapsed)
+}
+
+/// Activates the plant at the start; whether it is energised. Outside its limits it is refused
+/// where the gate would energise it now; in standby (nothing energised) the HAL starts and says
+/// so, and the policy resumes only inside the limits. A drive (`enforce`) is booted and
+/// supervised first, walked down only (no fault reset); it is walked up only where the gate is
+/// `armed` and it shows no fault: a fault found at the start waits for an operator's ack (the
+/// loop records it at its first cycle).
+fn start_plant<H: LoopBackend>(hal: &mut H, cfg: &Config, armed: bool, enforce: bool) -> Result<bool> {
+    match check_start(hal, cfg) {
+        Err(e) if !armed => eprintln!("afc hal: warning: {e:#}"),
+        r => r?,
+    }
+    let activate = |hal: &mut H| hal.activate().map_err(|e| anyhow::anyhow!("activating the {} backend: {e}", H::NAME));
+    if !enforce {
+        activate(hal)?;
+        return Ok(armed);
+    }
+    hal.set_standby(true);
+    activate(hal)?;
+    let armed = armed && !hal.drive_in_fault();
+    if armed {
+        hal.set_standby(false);
+        activate(hal)?;
+    }
+    Ok(armed)
 }
 
 /// Writes the histogram log and the report.
@@ -902,6 +1142,7 @@ fn finish<H: LoopBackend>(
         loop_wall_s: elapsed.as_secs_f64(),
         stopped_by_signal: signals::stop_signal(),
         end_of_run: lp.end_of_run,
+        gate: lp.gate,
         can,
     };
     write_report(dir, "hal-report.json", &report)?;

@@ -80,6 +80,29 @@ impl Law {
         self.reference.prepare(k);
     }
 
+    /// The answer to the state `x` of cycle `k` that the HAL published while not applying
+    /// commands (`command_flags::DISENGAGED`): no step, no adaptation, `u` = 0; the next
+    /// [`Law::step`] starts afresh as after a gap (the s2 estimator reset; with bumpless
+    /// engagement, the reference restarted at the measured state and the command ramped in).
+    pub fn hold(&mut self, k: u64, x: &[f64; afc_ipc::MAX_STATE]) -> CommandSample {
+        self.last_seq = None;
+        if self.bumpless {
+            self.engage_seq = None;
+        }
+        // The reference goes on (its sample at k, for the log): only the controller waits.
+        self.reference.seek(k);
+        let yd = self.reference.derivatives()[0];
+        CommandSample {
+            version: PROTOCOL_VERSION,
+            flags: afc_ipc::command_flags::DISENGAGED,
+            seq: k,
+            yd,
+            order: self.n as u32,
+            x: *x,
+            ..CommandSample::default()
+        }
+    }
+
     /// The command answering the state `x` of cycle `k` (timing, index and session left 0):
     /// a gap in the cycles (a stall, a restart) resets the s2 estimator; with bumpless
     /// engagement the first sample restarts the reference at the measured state and the

@@ -5,13 +5,17 @@
 #![deny(clippy::too_many_lines)]
 
 pub mod controller;
+pub mod enable;
+pub mod gate;
 pub mod hal;
 pub mod identify;
+pub mod keeper;
 pub mod law;
 pub mod logger;
 pub mod monitor;
 pub mod policy;
 pub mod progress;
+pub mod record;
 pub mod run;
 pub mod tune;
 pub mod vdrive;

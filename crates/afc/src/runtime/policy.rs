@@ -14,11 +14,20 @@
 //! Resumption: in the safe state, a valid command on a valid measurement resumes at once
 //! (`resume = "auto"`) or when the operator has re-armed (`"rearm"`); the backend is re-activated
 //! first, and if that fails the HAL stays in the safe state and says so ([`Cause::ResumeFailed`]).
+//! Every resumption needs the enable gate's [`Permit`] (`runtime::gate`): armed, with every hard
+//! fault of the session acknowledged; a start without it ([`Policy::start_disabled`]), a hard
+//! fault ([`Policy::hard_fault`]), a limit, and `"rearm"` all wait for a newer enable than the
+//! one in force when they happened.
 
 use afc_config::{Limits, Resume, SafeReaction};
 use afc_hal::ErrorKind;
 use afc_ipc::hal_flags;
 use afc_report::{Cause, Fault, MissRun, Reaction};
+
+use super::gate::Permit;
+
+/// Faults held for the loop to hand to the fault record ([`Policy::take_new_faults`]).
+const NEW_FAULTS: usize = 4;
 
 /// What the policy needs of the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,9 +151,21 @@ pub struct Policy {
     measurement_valid: bool,
     /// A limit made the safe reaction: only an operator's re-arm resumes, and only inside.
     limit_latched: bool,
+    /// Not yet enabled, or a hard fault: only a newer enable resumes.
+    enable_latched: bool,
+    /// The enable generation in force when the safe state was entered (a re-arm is a newer one).
+    latch_generation: u32,
+    /// The last permit seen.
+    permit: Permit,
+    /// Hard faults of this run (the drive changed state by itself): each must be acknowledged.
+    hard_faults: u32,
     inside_limits: bool,
     last_u: f64,
     last_seq: u64,
+    /// Faults since the last [`Policy::take_new_faults`] (beyond its room: counted).
+    new_faults: [Option<Fault>; NEW_FAULTS],
+    new_count: usize,
+    new_dropped: u64,
 }
 
 /// The limit the state `x = [y, y', ...]` is about to cross, if any: the predicted stop beyond a
@@ -191,10 +212,63 @@ impl Policy {
             after_overrun: false,
             measurement_valid: true,
             limit_latched: false,
+            enable_latched: false,
+            latch_generation: 0,
+            permit: Permit { armed: true, generation: 0, acked_hard: 0 },
+            hard_faults: 0,
             inside_limits: true,
             last_u: 0.0,
             last_seq: 0,
+            new_faults: [None; NEW_FAULTS],
+            new_count: 0,
+            new_dropped: 0,
         }
+    }
+
+    /// The run starts with the plant not energised: the first command waits for an enable newer
+    /// than `permit` (the gate's at the start). No fault is recorded: nothing went wrong.
+    pub fn start_disabled(&mut self, permit: Permit) {
+        self.in_safe = true;
+        self.enable_latched = true;
+        self.permit = permit;
+        self.latch_generation = permit.generation;
+    }
+
+    /// The fault just recorded was the drive changing state by itself (it rebooted, or left
+    /// operation enabled): resuming needs its acknowledgement and a newer enable, whatever
+    /// `resume` says.
+    pub fn hard_fault(&mut self) {
+        self.hard_faults = self.hard_faults.saturating_add(1);
+        self.enable_latched = true;
+        self.latch_generation = self.permit.generation;
+    }
+
+    /// Hands the faults recorded since the last call to `f` (oldest first), and how many did not
+    /// fit in between.
+    pub fn take_new_faults(&mut self, mut f: impl FnMut(Fault)) -> u64 {
+        for slot in &mut self.new_faults[..self.new_count] {
+            if let Some(x) = slot.take() {
+                f(x);
+            }
+        }
+        self.new_count = 0;
+        std::mem::take(&mut self.new_dropped)
+    }
+
+    /// The enable generation the last resume attempt used.
+    pub fn taken_generation(&self) -> u32 {
+        self.latch_generation
+    }
+
+    /// Whether the HAL is in its safe state (or not yet enabled).
+    pub fn in_safe(&self) -> bool {
+        self.in_safe
+    }
+
+    /// Whether it waits for an operator's enable (not yet enabled, a hard fault, a limit, or
+    /// `resume = "rearm"` after a fault).
+    pub fn awaiting_enable(&self) -> bool {
+        self.in_safe && (self.enable_latched || self.limit_latched || self.s.resume == Resume::Rearm)
     }
 
     pub fn records(&self) -> &Records {
@@ -202,10 +276,6 @@ impl Policy {
     }
     pub fn into_records(self) -> Records {
         self.r
-    }
-    #[cfg(test)]
-    pub fn in_safe_state(&self) -> bool {
-        self.in_safe
     }
     pub fn consecutive_misses(&self) -> u32 {
         self.consecutive
@@ -231,7 +301,14 @@ impl Policy {
     }
 
     fn fault(&mut self, k: u64, cause: Cause, reaction: Reaction) {
-        self.r.faults.push(Fault { cycle: k, cause, reaction });
+        let f = Fault { cycle: k, cause, reaction };
+        self.r.faults.push(f);
+        if self.new_count < NEW_FAULTS {
+            self.new_faults[self.new_count] = Some(f);
+            self.new_count += 1;
+        } else {
+            self.new_dropped += 1;
+        }
     }
 
     /// Enters the safe state for `cause` at cycle `k`; the reaction to make, if not in it already.
@@ -240,6 +317,7 @@ impl Policy {
             return None;
         }
         self.in_safe = true;
+        self.latch_generation = self.permit.generation;
         self.fault(k, cause, reaction(self.s.safe_reaction));
         Some(self.s.safe_reaction)
     }
@@ -298,9 +376,10 @@ impl Policy {
         self.measurement_valid
     }
 
-    /// The outcome of waiting for cycle `k`'s command; `rearm`: the operator re-armed since the
-    /// last call.
-    pub fn on_command(&mut self, k: u64, answer: Answer, rearm: bool) -> Action {
+    /// The outcome of waiting for cycle `k`'s command, under the enable gate's `permit` of this
+    /// cycle.
+    pub fn on_command(&mut self, k: u64, answer: Answer, permit: Permit) -> Action {
+        self.permit = permit;
         match answer {
             // Not applied: the loop ends as at the end of its cycles, and the HAL's stop follows.
             Answer::Stopped | Answer::End => Action::Stop { react: None },
@@ -312,13 +391,21 @@ impl Policy {
                 if !self.in_safe {
                     return Action::Write(u);
                 }
+                // A re-arm is an enable newer than the one in force when the safe state began.
+                let rearmed = permit.generation != self.latch_generation;
+                let needs_rearm = self.enable_latched || self.limit_latched || self.s.resume == Resume::Rearm;
                 let go = self.measurement_valid
                     && self.inside_limits
-                    && match self.s.resume {
-                        Resume::Auto if !self.limit_latched => true,
-                        _ => rearm,
-                    };
-                if go { Action::Resume(u) } else { Action::Idle }
+                    && permit.armed
+                    && permit.acked_hard >= self.hard_faults
+                    && (rearmed || !needs_rearm);
+                if go {
+                    // This enable is used up by the attempt: a failed one needs a newer.
+                    self.latch_generation = permit.generation;
+                    Action::Resume(u)
+                } else {
+                    Action::Idle
+                }
             }
             Answer::Missing if self.s.lockstep => {
                 self.miss(k);
@@ -345,12 +432,15 @@ impl Policy {
             Ok(()) => {
                 self.in_safe = false;
                 self.limit_latched = false;
+                self.enable_latched = false;
                 self.fault(k, Cause::Resumed, Reaction::ApplyCommands);
                 Action::Write(u)
             }
             Err(_) => {
                 // Stays in the safe state (and makes it again: the activation may have half
-                // succeeded).
+                // succeeded). Another attempt (with its fault resets) waits for an operator's
+                // enable: a drive whose fault comes back is not reset again and again.
+                self.enable_latched = true;
                 self.fault(k, Cause::ResumeFailed, reaction(self.s.safe_reaction));
                 Action::React(self.s.safe_reaction)
             }
@@ -382,7 +472,7 @@ impl Policy {
         let mut f = 0;
         if self.in_safe {
             f |= hal_flags::SAFE_REACTION;
-            if self.s.resume == Resume::Rearm {
+            if self.awaiting_enable() {
                 f |= hal_flags::AWAITING_REARM;
             }
         }
@@ -420,10 +510,18 @@ mod tests {
         }
     }
 
+    /// The gate's permit: armed, every hard fault acknowledged, and, with `rearm`, an enable newer
+    /// than the one in force when the safe state began.
+    fn permit(p: &Policy, rearm: bool) -> Permit {
+        let g = p.latch_generation;
+        Permit { armed: true, generation: if rearm { g.wrapping_add(1) } else { g }, acked_hard: u32::MAX }
+    }
+
     /// One cycle as the loop runs it, with a backend that always accepts.
     fn cycle(p: &mut Policy, k: u64, answer: Answer, rearm: bool) -> Action {
         assert_eq!(p.on_read(k, Ok(&[0.1, 0.0])), None);
-        let a = p.on_command(k, answer, rearm);
+        let pm = permit(p, rearm);
+        let a = p.on_command(k, answer, pm);
         match a {
             Action::Write(u) => assert_eq!(p.on_written(k, u, Ok(())), None),
             Action::Resume(u) => {
@@ -448,7 +546,7 @@ mod tests {
             assert_eq!(p.applied_input(), 2.0);
         }
         assert_eq!(cycle(&mut p, 4, Answer::Missing, false), Action::React(SafeReaction::QuickStop));
-        assert!(p.in_safe_state() && p.applied_input() == 0.0);
+        assert!(p.in_safe() && p.applied_input() == 0.0);
         assert_eq!(cycle(&mut p, 5, Answer::Missing, false), Action::Idle, "one reaction, not one per miss");
         let r = p.records();
         assert_eq!((r.misses, r.held, r.applied), (5, 3, 1));
@@ -477,9 +575,9 @@ mod tests {
         for k in 1..=4 {
             cycle(&mut p, k, Answer::Missing, false);
         }
-        assert!(p.in_safe_state());
+        assert!(p.in_safe());
         assert_eq!(cycle(&mut p, 5, Answer::Command(3.0), false), Action::Resume(3.0));
-        assert!(!p.in_safe_state());
+        assert!(!p.in_safe());
         assert_eq!(p.last_command(), 3.0);
         assert_eq!(causes(&p), vec![(4, Cause::CommandsMissed), (5, Cause::Resumed)]);
     }
@@ -504,12 +602,15 @@ mod tests {
         let mut p = Policy::new(settings());
         cycle(&mut p, 0, Answer::Command(1.0), false);
         p.on_read(1, Err(ErrorKind::DeviceFault));
-        assert!(p.in_safe_state());
+        assert!(p.in_safe());
         p.on_read(2, Ok(&[0.0, 0.0]));
-        let a = p.on_command(2, Answer::Command(1.0), false);
+        let a = {
+            let pm = permit(&p, false);
+            p.on_command(2, Answer::Command(1.0), pm)
+        };
         assert_eq!(a, Action::Resume(1.0));
         assert_eq!(p.on_resumed(2, 1.0, Err(ErrorKind::DeviceFault)), Action::React(SafeReaction::QuickStop));
-        assert!(p.in_safe_state(), "a failed activation must not resume");
+        assert!(p.in_safe(), "a failed activation must not resume");
         assert_eq!(causes(&p), vec![(1, Cause::BackendError), (2, Cause::ResumeFailed)]);
         assert_eq!(p.records().applied, 1);
     }
@@ -520,7 +621,14 @@ mod tests {
         for (k, x) in [(0, [f64::NAN, 0.0]), (1, [0.0, 1000.0]), (2, [f64::INFINITY, 0.0])] {
             p.on_read(k, Ok(&x));
             assert!(!p.measurement_valid());
-            assert_eq!(p.on_command(k, Answer::Command(1.0), true), Action::Idle, "no resumption on cycle {k}");
+            assert_eq!(
+                {
+                    let pm = permit(&p, true);
+                    p.on_command(k, Answer::Command(1.0), pm)
+                },
+                Action::Idle,
+                "no resumption on cycle {k}"
+            );
         }
         assert_eq!(causes(&p), vec![(0, Cause::InvalidMeasurement)]);
         assert_eq!(cycle(&mut p, 3, Answer::Command(1.0), false), Action::Resume(1.0));
@@ -581,11 +689,23 @@ mod tests {
     fn the_controllers_end_of_run_stops_the_loop_without_a_miss_or_a_fault() {
         let mut p = Policy::new(settings());
         assert_eq!(cycle(&mut p, 0, Answer::Command(1.5), false), Action::Write(1.5));
-        assert_eq!(p.on_command(1, Answer::End, false), Action::Stop { react: None });
+        assert_eq!(
+            {
+                let pm = permit(&p, false);
+                p.on_command(1, Answer::End, pm)
+            },
+            Action::Stop { react: None }
+        );
         assert_eq!((p.records().misses, p.records().faults.items().len()), (0, 0));
         // In lockstep too, where a missing answer would be a stall.
         let mut p = Policy::new(Settings { lockstep: true, ..settings() });
-        assert_eq!(p.on_command(0, Answer::End, false), Action::Stop { react: None });
+        assert_eq!(
+            {
+                let pm = permit(&p, false);
+                p.on_command(0, Answer::End, pm)
+            },
+            Action::Stop { react: None }
+        );
         assert_eq!(p.records().misses, 0);
     }
 
@@ -596,7 +716,7 @@ mod tests {
         for k in 1..=4 {
             cycle(&mut p, k, Answer::Missing, false);
         }
-        assert!(p.in_safe_state());
+        assert!(p.in_safe());
         assert_eq!(p.applied_input(), 4.0);
         assert_eq!(p.records().faults.items()[0].reaction, Reaction::Hold);
     }
@@ -627,13 +747,31 @@ mod tests {
         assert_eq!(causes(&p), vec![(1, Cause::UpperLimit)]);
         // Resume = auto does not resume a limit, not even once stopped inside.
         assert_eq!(p.on_read(2, Ok(&[0.95, 0.0])), None);
-        assert_eq!(p.on_command(2, Answer::Command(1.0), false), Action::Idle);
+        assert_eq!(
+            {
+                let pm = permit(&p, false);
+                p.on_command(2, Answer::Command(1.0), pm)
+            },
+            Action::Idle
+        );
         // A re-arm while the axis is still beyond: refused.
         p.on_read(3, Ok(&[1.2, 0.0]));
-        assert_eq!(p.on_command(3, Answer::Command(1.0), true), Action::Idle);
+        assert_eq!(
+            {
+                let pm = permit(&p, true);
+                p.on_command(3, Answer::Command(1.0), pm)
+            },
+            Action::Idle
+        );
         // A re-arm inside: resumed.
         p.on_read(4, Ok(&[0.95, 0.0]));
-        assert_eq!(p.on_command(4, Answer::Command(1.0), true), Action::Resume(1.0));
+        assert_eq!(
+            {
+                let pm = permit(&p, true);
+                p.on_command(4, Answer::Command(1.0), pm)
+            },
+            Action::Resume(1.0)
+        );
         // The lower side and the speed.
         let mut q = Policy::new(Settings { limits: Some(limits), ..settings() });
         assert_eq!(q.on_read(0, Ok(&[-0.5, -3.3])), Some(SafeReaction::QuickStop));
@@ -692,7 +830,8 @@ mod tests {
                     Answer::Missing
                 };
                 let rearm = next() % 50 == 0;
-                match p.on_command(k, answer, rearm) {
+                let pm = permit(&p, rearm);
+                match p.on_command(k, answer, pm) {
                     Action::Write(u) => assert_eq!(p.on_written(k, u, Ok(())), None),
                     Action::Resume(u) => {
                         assert_eq!(p.on_resumed(k, u, Ok(())), Action::Write(u));
@@ -719,5 +858,60 @@ mod tests {
             assert!(entered == resumed || entered == resumed + 1, "run {run}: {:?}", r.faults.items());
             assert!(r.miss_runs.items().windows(2).all(|w| w[0].first + w[0].count < w[1].first), "run {run}");
         }
+    }
+
+    #[test]
+    fn a_run_started_disabled_waits_for_a_newer_enable() {
+        let mut p = Policy::new(settings());
+        let at_start = Permit { armed: false, generation: 4, acked_hard: 0 };
+        p.start_disabled(at_start);
+        assert!(p.in_safe() && p.awaiting_enable());
+        assert_eq!(p.flags() & hal_flags::AWAITING_REARM, hal_flags::AWAITING_REARM);
+        p.on_read(0, Ok(&[0.0, 0.0]));
+        // Commands come, resume is "auto": nothing is energised without the operator.
+        assert_eq!(p.on_command(0, Answer::Command(1.0), at_start), Action::Idle);
+        // Armed but by the enable in force at the start (none newer): still nothing.
+        assert_eq!(p.on_command(1, Answer::Command(1.0), Permit { armed: true, ..at_start }), Action::Idle);
+        // An enable: a newer generation, armed.
+        let enabled = Permit { armed: true, generation: 5, acked_hard: 0 };
+        assert_eq!(p.on_command(2, Answer::Command(1.0), enabled), Action::Resume(1.0));
+        assert_eq!(p.on_resumed(2, 1.0, Ok(())), Action::Write(1.0));
+        assert!(causes(&p).iter().all(|(_, c)| *c == Cause::Resumed), "no fault at the start: {:?}", causes(&p));
+    }
+
+    #[test]
+    fn a_hard_fault_waits_for_its_ack_and_an_enable_whatever_resume_says() {
+        let mut p = Policy::new(settings());
+        let permit = Permit { armed: true, generation: 1, acked_hard: 0 };
+        p.on_read(0, Ok(&[0.0, 0.0]));
+        assert_eq!(p.on_command(0, Answer::Command(1.0), permit), Action::Write(1.0));
+        // The drive rebooted: a backend error, and the loop marks it hard.
+        assert_eq!(p.on_read(1, Err(ErrorKind::DeviceFault)), Some(SafeReaction::QuickStop));
+        p.hard_fault();
+        p.on_read(2, Ok(&[0.0, 0.0]));
+        // resume = "auto" would resume here; a hard fault does not.
+        assert_eq!(p.on_command(2, Answer::Command(1.0), permit), Action::Idle);
+        // A newer enable before the ack covers it: not enough.
+        assert_eq!(p.on_command(3, Answer::Command(1.0), Permit { generation: 2, ..permit }), Action::Idle);
+        // Acknowledged but no newer enable than the one in force at the fault: not enough either.
+        assert_eq!(p.on_command(4, Answer::Command(1.0), Permit { acked_hard: 1, ..permit }), Action::Idle);
+        let ok = Permit { armed: true, generation: 2, acked_hard: 1 };
+        assert_eq!(p.on_command(5, Answer::Command(1.0), ok), Action::Resume(1.0));
+    }
+
+    #[test]
+    fn a_disarmed_gate_stops_an_automatic_resume() {
+        let mut p = Policy::new(settings());
+        let permit = Permit { armed: true, generation: 0, acked_hard: 0 };
+        p.on_read(0, Ok(&[0.0, 0.0]));
+        assert_eq!(p.on_command(0, Answer::Missing, permit), Action::Hold(0.0));
+        for k in 1..=3 {
+            p.on_command(k, Answer::Missing, permit);
+        }
+        assert!(p.in_safe());
+        // resume = "auto": valid commands again, but the gate is not armed (an enable lapsed).
+        let off = Permit { armed: false, ..permit };
+        assert_eq!(p.on_command(5, Answer::Command(1.0), off), Action::Idle);
+        assert_eq!(p.on_command(6, Answer::Command(1.0), permit), Action::Resume(1.0));
     }
 }

@@ -438,7 +438,37 @@ fn supervise(procs: &mut [Proc], launcher: &Launcher, rt: &RuntimeConfig) -> Res
         if let Some(s) = procs[2].child.try_wait()? {
             procs[2].exits.push(describe(s));
             procs[2].running = false;
-            return Ok(s);
+            // A HAL that failed (killed, crashed) is started again as `supervisor.restart_hal`
+            // says, as systemd's unit does; one that ended its cycles ends the run. The new HAL
+            // energises nothing by itself: its fault record holds the unclean end, which waits
+            // for an operator's `afc ack` and `afc enable`.
+            let again = failed(s)
+                && policy(Role::Hal) != Restart::Never
+                && procs[2].restarts < rt.max_restarts
+                && !signals::stop_requested()
+                && !stop_sent
+                && controller_ended.is_none();
+            if !again {
+                return Ok(s);
+            }
+            let p = &mut procs[2];
+            eprintln!("afc run: the HAL process (pid {}) stopped: {}; starting it again", p.child.id(), describe(s));
+            std::thread::sleep(Duration::from_secs_f64(rt.restart_delay));
+            let _ = afc_ipc::clean_dead_nodes(&rt.deployment);
+            match launcher.spawn(Role::Hal, p.restarts + 1) {
+                Ok(child) => {
+                    p.restarts += 1;
+                    p.pids.push(child.id());
+                    eprintln!("afc run: restarted the HAL process (pid {})", child.id());
+                    p.child = child;
+                    p.running = true;
+                }
+                Err(e) => {
+                    eprintln!("afc run: could not restart the HAL: {e:#}");
+                    return Ok(s);
+                }
+            }
+            continue;
         }
         for p in procs.iter_mut().take(2) {
             if !p.running {
@@ -554,6 +584,7 @@ fn collect(
         loggers,
         can: hal.can,
         vdrive,
+        hal_gate: hal.gate,
         domain_removed,
         shm_left,
         shm_private: true,

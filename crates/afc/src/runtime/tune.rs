@@ -220,6 +220,83 @@ pub fn load_changes(dir: &Path) -> Result<Vec<ParamChange>> {
     Ok(out)
 }
 
+/// The request a change of the list made: its keys and the values it set.
+fn request_of(c: &ParamChange) -> SetRequest {
+    let mut req = SetRequest { uid: c.requester_uid, ..SetRequest::default() };
+    for key in param_keys::ALL {
+        if c.keys & key == 0 || req.count as usize >= MAX_SET_KEYS {
+            continue;
+        }
+        let v = match key {
+            param_keys::GAMMA1 => c.gamma1,
+            param_keys::GAMMA2 => c.gamma2,
+            param_keys::SIGMA1 => c.sigma1,
+            param_keys::SIGMA2 => c.sigma2,
+            param_keys::BETA => c.beta,
+            param_keys::REF_AMPLITUDE => c.ref_amplitude,
+            param_keys::REF_PERIOD => c.ref_period,
+            _ => c.ref_kind as f64,
+        };
+        req.keys[req.count as usize] = key;
+        req.values[req.count as usize] = v;
+        req.count += 1;
+    }
+    req
+}
+
+/// Checks a loaded change list as `afc set` checked each change when it was made: from the
+/// config's parameters, every change's keys within their `[tuning]` ranges and largest steps, at
+/// most `tuning.max_changes`, Theorem 2's condition, and the parameters it records exactly what
+/// its keys give. A file anyone could have edited is not trusted more than a live request.
+/// `Err`: the first line (1-based: one change per line) that fails, and why.
+pub fn verify_changes(cfg: &Config, ctrl: &afcmac::Afcmac, list: &[ParamChange]) -> Result<(), (usize, String)> {
+    let t = &cfg.tuning;
+    if list.len() > t.max_changes {
+        return Err((t.max_changes + 1, format!("more than tuning.max_changes = {} changes", t.max_changes)));
+    }
+    let mut current = initial_params(cfg);
+    for (i, c) in list.iter().enumerate() {
+        let line = i + 1;
+        if c.keys == 0 || c.keys & !param_keys::ALL.iter().fold(0, |a, k| a | k) != 0 {
+            return Err((line, format!("change {}: no keys, or unknown ones ({:#x})", c.index, c.keys)));
+        }
+        let next = check_request(cfg, ctrl, &current, &request_of(c), c.requester_uid)
+            .map_err(|e| (line, format!("change {}: {e}", c.index)))?;
+        let same = |a: f64, b: f64| a.to_bits() == b.to_bits();
+        let recorded = [c.gamma1, c.gamma2, c.sigma1, c.sigma2, c.beta, c.ref_amplitude, c.ref_period];
+        let given =
+            [next.gamma1, next.gamma2, next.sigma1, next.sigma2, next.beta, next.ref_amplitude, next.ref_period];
+        if !recorded.iter().zip(&given).all(|(a, b)| same(*a, *b)) || next.ref_kind != c.ref_kind {
+            return Err((line, format!("change {}: the parameters it records are not what its keys give", c.index)));
+        }
+        current = *c;
+    }
+    Ok(())
+}
+
+/// The run's change list in `dir` for a (re)starting controller: as `afc set` made it, or none.
+/// A list that cannot be read or fails [`verify_changes`] is refused, saying which line and why,
+/// and the controller starts from the config's parameters.
+pub fn load_verified(cfg: &Config, ctrl: &afcmac::Afcmac, dir: &Path) -> Vec<ParamChange> {
+    let path = dir.join(CHANGES_FILE);
+    let refuse = |why: String| {
+        eprintln!(
+            "afc controller: refused {}: {why}; starting from the config's parameters instead (nothing of the \
+             list is applied)",
+            path.display()
+        );
+        Vec::new()
+    };
+    let list = match load_changes(dir) {
+        Ok(l) => l,
+        Err(e) => return refuse(format!("{e:#}")),
+    };
+    match verify_changes(cfg, ctrl, &list) {
+        Ok(()) => list,
+        Err((line, why)) => refuse(format!("line {line}: {why}")),
+    }
+}
+
 fn write_changes(dir: &Path, list: &[ParamChange]) -> std::io::Result<()> {
     let text = format!("[{}]\n", list.iter().map(change_to_json).collect::<Vec<_>>().join(",\n"));
     let path = dir.join(CHANGES_FILE);
@@ -497,22 +574,69 @@ fn serve(s: TunerStart, mailbox: &Mailbox, stop: &AtomicBool, ready: std::sync::
 /// `afc set DEPLOYMENT KEY=VALUE...`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SetArgs {
-    /// The deployment (its `deployment.name`).
-    pub deployment: String,
+    /// The deployment, the answer's wait and form.
+    #[command(flatten)]
+    pub to: super::enable::RequestArgs,
     /// gamma1, gamma2, sigma1, sigma2, beta, reference.kind (constant, square, sine),
     /// reference.amplitude, reference.period.
     #[arg(required = true, value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Seconds to wait for the answer.
-    #[arg(long, default_value_t = 5.0)]
-    pub timeout: f64,
-    /// Print the answer as JSON.
-    #[arg(long)]
-    pub json: bool,
-    /// Test only: state this uid in the request instead of the process's own.
-    #[cfg(feature = "test-hooks")]
-    #[arg(long, hide = true)]
-    pub claim_uid: Option<u32>,
+}
+
+/// The uid that owns deployment `d`'s shared memory, if it is not this process's: only the
+/// deployment's user may change it (`afc set`, `afc enable`, `afc ack`).
+pub fn foreign_owner(d: &str) -> Option<u32> {
+    use std::os::unix::fs::MetadataExt;
+    let me = afc_ipc::effective_uid();
+    afc_ipc::shm_files(d)
+        .iter()
+        .find_map(|n| std::fs::metadata(Path::new("/dev/shm").join(n)).ok().map(|m| m.uid()).filter(|u| *u != me))
+}
+
+type IpcNode = afc_ipc::iceoryx2::node::Node<afc_ipc::iceoryx2::service::ipc::Service>;
+
+/// A node of this user on deployment `d` and the service `open` finds there (`afc set`, `afc
+/// enable`, `afc ack`): refused, naming the owner, where the deployment is another user's (`act`:
+/// what is refused); `missing` where no process of this user serves it.
+pub fn connect<S>(
+    d: &str,
+    role: &str,
+    act: &str,
+    missing: &str,
+    open: impl Fn(&IpcNode, &str) -> Result<Option<S>, afc_ipc::IpcError>,
+) -> Result<(IpcNode, S)> {
+    let me = afc_ipc::effective_uid();
+    let node = match afc_ipc::node(d, role) {
+        Ok(n) => n,
+        Err(e) => match foreign_owner(d) {
+            Some(owner) => bail!(
+                "deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may {act} \
+                 (its iceoryx2 files are that user's alone; iceoryx2: {e})"
+            ),
+            None => return Err(e.into()),
+        },
+    };
+    let Some(service) = open(&node, d)? else {
+        if let Some(owner) = foreign_owner(d) {
+            bail!("deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may {act}");
+        }
+        bail!("{missing}");
+    };
+    Ok((node, service))
+}
+
+/// Polls `receive` for an answer until `timeout` s have passed (then `unknown` is the error).
+pub fn await_answer<T>(mut receive: impl FnMut() -> Option<T>, timeout: f64, unknown: &str) -> Result<T> {
+    let until = Instant::now() + Duration::from_secs_f64(timeout);
+    loop {
+        if let Some(r) = receive() {
+            return Ok(r);
+        }
+        if Instant::now() > until {
+            bail!("{unknown}");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
 }
 
 /// `KEY=VALUE` as a request entry.
@@ -540,65 +664,34 @@ pub fn parse_entry(s: &str) -> Result<(u32, f64)> {
 
 /// `afc set`: exit status 0 applied, 1 refused or not applied.
 pub fn set(args: SetArgs) -> Result<bool> {
-    afc_config::check_deployment_name(&args.deployment).map_err(|e| anyhow::anyhow!("deployment name: {e}"))?;
+    afc_config::check_deployment_name(&args.to.deployment).map_err(|e| anyhow::anyhow!("deployment name: {e}"))?;
     if args.set.len() > MAX_SET_KEYS {
         bail!("at most {MAX_SET_KEYS} keys in one change");
     }
     let mut req = SetRequest { uid: afc_ipc::effective_uid(), count: args.set.len() as u32, ..SetRequest::default() };
     #[cfg(feature = "test-hooks")]
-    if let Some(u) = args.claim_uid {
+    if let Some(u) = args.to.claim_uid {
         req.uid = u;
     }
     for (i, s) in args.set.iter().enumerate() {
         (req.keys[i], req.values[i]) = parse_entry(s)?;
     }
-    let d = &args.deployment;
-    let me = afc_ipc::effective_uid();
-    let foreign = || {
-        use std::os::unix::fs::MetadataExt;
-        afc_ipc::shm_files(d)
-            .iter()
-            .find_map(|n| std::fs::metadata(Path::new("/dev/shm").join(n)).ok().map(|m| m.uid()).filter(|u| *u != me))
-    };
-    let node = match afc_ipc::node(d, "set") {
-        Ok(n) => n,
-        Err(e) => match foreign() {
-            Some(owner) => bail!(
-                "deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may change it \
-                 (its iceoryx2 files are that user's alone; iceoryx2: {e})"
-            ),
-            None => return Err(e.into()),
-        },
-    };
-    let Some(tune) = afc_ipc::open_existing_tuning(&node, d)? else {
-        if let Some(owner) = foreign() {
-            bail!(
-                "deployment `{d}` belongs to uid {owner}, this is uid {me}: only the deployment's user may change it"
-            );
-        }
-        bail!(
-            "deployment `{d}` serves no tuning service for this user (uid {}): it is not running, runs as another \
-             user (a deployment's services are its user's alone), or has tuning.enabled = false",
-            afc_ipc::effective_uid()
-        );
-    };
+    let d = &args.to.deployment;
+    let missing = format!(
+        "deployment `{d}` serves no tuning service for this user (uid {}): it is not running, runs as another user \
+         (a deployment's services are its user's alone), or has tuning.enabled = false",
+        afc_ipc::effective_uid()
+    );
+    let (_node, tune) = connect(d, "set", "change it", &missing, afc_ipc::open_existing_tuning)?;
     let client = tune.client_builder().create().map_err(|e| anyhow::anyhow!("tuning client: {e:?}"))?;
     let pending = client.send_copy(req).map_err(|e| anyhow::anyhow!("sending the request: {e:?}"))?;
-    let until = Instant::now() + Duration::from_secs_f64(args.timeout);
-    let answer = loop {
-        if let Ok(Some(r)) = pending.receive() {
-            break *r;
-        }
-        if Instant::now() > until {
-            bail!(
-                "no answer from deployment `{d}` within {} s: whether it applied the change is unknown",
-                args.timeout
-            );
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let unknown = format!(
+        "no answer from deployment `{d}` within {} s: whether it applied the change is unknown",
+        args.to.timeout
+    );
+    let answer = await_answer(|| pending.receive().ok().flatten().map(|r| *r), args.to.timeout, &unknown)?;
     let applied = answer.status == set_status::APPLIED;
-    if args.json {
+    if args.to.json {
         let v = serde_json::json!({
             "applied": applied,
             "status": match answer.status { set_status::APPLIED => "applied", set_status::REFUSED => "refused", _ => "not applied" },
@@ -635,6 +728,62 @@ mod tests {
 
     fn check(cfg: &Config, entries: &[&str]) -> Result<ParamChange, String> {
         check_request(cfg, &cfg.build_controller(), &initial_params(cfg), &request(entries, 7), 7)
+    }
+
+    /// A list as `afc set` would have written it: each change checked from the one before.
+    fn list_of(cfg: &Config, changes: &[&[&str]]) -> Vec<ParamChange> {
+        let ctrl = cfg.build_controller();
+        let mut current = initial_params(cfg);
+        let mut out = Vec::new();
+        for (i, entries) in changes.iter().enumerate() {
+            let mut c = check_request(cfg, &ctrl, &current, &request(entries, 7), 7).unwrap();
+            (c.index, c.seq) = (i as u64, 100 * i as u64);
+            out.push(c);
+            current = c;
+        }
+        out
+    }
+
+    #[test]
+    fn a_reloaded_change_list_is_checked_as_afc_set_checked_it() {
+        let cfg = config("");
+        let ctrl = cfg.build_controller();
+        let good = list_of(&cfg, &[&["gamma1=55"], &["gamma1=80", "beta=1.5"]]);
+        assert_eq!(verify_changes(&cfg, &ctrl, &good), Ok(()));
+        // Tampered: a gain far out of its range, in the second line.
+        let mut bad = good.clone();
+        bad[1].gamma1 = 1e300;
+        let (line, why) = verify_changes(&cfg, &ctrl, &bad).unwrap_err();
+        assert_eq!(line, 2);
+        assert!(why.contains("outside its range"), "{why}");
+        // One step over max_step (30 from 55), though inside the range.
+        let mut bad = good.clone();
+        bad[1].gamma1 = 85.5;
+        let (line, why) = verify_changes(&cfg, &ctrl, &bad).unwrap_err();
+        assert!(line == 2 && why.contains("largest step"), "{why}");
+        // A value recorded without its key: not what the keys give.
+        let mut bad = good.clone();
+        bad[0].gamma2 += 1.0;
+        assert!(verify_changes(&cfg, &ctrl, &bad).unwrap_err().1.contains("not what its keys give"));
+        // Theorem 2 (sigma1 beyond 0.5858 for ex1).
+        let mut bad = list_of(&cfg, &[&["sigma1=0.58"]]);
+        bad[0].sigma1 = 0.7;
+        assert!(verify_changes(&cfg, &ctrl, &bad).unwrap_err().1.contains("Theorem 2"));
+        // More changes than the config allows.
+        let few = config("[tuning]\nmax_changes = 1\n");
+        assert!(verify_changes(&few, &few.build_controller(), &good).unwrap_err().1.contains("max_changes"));
+        // On disk, a refused list is not applied: the controller starts from the config.
+        let dir = std::env::temp_dir().join(format!("afc-tune-verify-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut bad = good.clone();
+        bad[1].gamma1 = 1e300;
+        write_changes(&dir, &bad).unwrap();
+        assert!(load_verified(&cfg, &ctrl, &dir).is_empty());
+        write_changes(&dir, &good).unwrap();
+        assert_eq!(load_verified(&cfg, &ctrl, &dir).len(), 2);
+        std::fs::write(dir.join(CHANGES_FILE), "[{\"seq\": 1}]").unwrap();
+        assert!(load_verified(&cfg, &ctrl, &dir).is_empty(), "an unreadable list is refused too");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
