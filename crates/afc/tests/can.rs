@@ -344,6 +344,11 @@ fn a_drive_fault_with_emcy_gets_the_safe_reaction_and_a_clear_report() {
     assert_eq!(f.cycle, 300 - first - 1, "{:?}", run.faults);
     // resume = "rearm": no commands after the fault.
     assert_eq!(run.commands_applied, 300 - first - 1);
+    // The fault record keeps the EMCY's eight bytes (code 0x2310 little-endian, register 0x01),
+    // and the fault's entry the statusword and the same bytes.
+    let record = std::fs::read_to_string(out.join("fault-record.jsonl")).unwrap();
+    assert!(record.lines().any(|l| l.contains("\"kind\":\"emcy\"") && l.contains("\"bytes\":\"10 23 01")), "{record}");
+    assert!(record.lines().any(|l| l.contains("\"kind\":\"fault\"") && l.contains("\"emcy\":\"10 23 01")), "{record}");
 }
 
 #[cfg(feature = "test-hooks")]
@@ -1109,8 +1114,9 @@ fn under_systemd_the_hal_never_energises_without_an_operator_after_a_hang_or_a_l
     roles.start("logger", &[]);
     roles.start("controller", &[]);
     let bus = hal_can::bus::Bus::open_all("vcan0").unwrap();
-    // HAL 1 hangs at cycle 150 (3 s): its loop stops, and systemd's watchdog kills it (SIGABRT).
-    let hal = roles.start("hal", &["--cycles", "0", "--inject-hal-stall", "150:60000"]);
+    // HAL 1 hangs at cycle 750 (15 s, after the enable below): its loop stops, and systemd's watchdog
+    // kills it (SIGABRT).
+    let hal = roles.start("hal", &["--cycles", "0", "--inject-hal-stall", "750:60000"]);
     assert!(!enabled_within(&bus, budget(Duration::from_secs(2))), "energised on request without a request");
     let (ok, text) = gate(&["enable", &d, "--claim-uid", "4242"]);
     assert!(!ok && text.contains("uid 4242"), "another uid: {text}");
@@ -1120,7 +1126,7 @@ fn under_systemd_the_hal_never_energises_without_an_operator_after_a_hang_or_a_l
     // The hang: SYNCs stop.
     let t = Instant::now();
     let mut last_sync = Instant::now();
-    while t.elapsed() < budget(Duration::from_secs(30)) && last_sync.elapsed() < Duration::from_secs(2) {
+    while t.elapsed() < budget(Duration::from_secs(45)) && last_sync.elapsed() < Duration::from_secs(2) {
         if let Ok(Some(hal_can::bus::Received::Data { id: 0x080, .. })) = bus.recv(Duration::from_millis(50)) {
             last_sync = Instant::now();
         }

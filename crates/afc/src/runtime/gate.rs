@@ -51,6 +51,8 @@ pub enum Event {
     Acknowledged { uid: u32, up_to: u64 },
     /// The HAL ended cleanly. `in_safe`: it ended in its safe state after a fault.
     Stop { cycle: u64, reason: String, in_safe: bool },
+    /// An EMCY the drive sent: its eight bytes, hex, as received (the record keeps every one).
+    Emcy { cycle: u64, bytes: String },
     /// The file was rotated: every fault still unacknowledged then was carried over before this.
     Rotated { previous_entries: u64 },
     /// A fault still unacknowledged, carried over (by a rotation) or noted without an entry of
@@ -222,7 +224,7 @@ impl Gate {
                 }
                 Event::Carried { what } => pending.push(Pending { seq: e.seq, what: what.clone() }),
                 Event::Damaged { line, .. } => pending.push(Pending { seq: e.seq, what: damage_text(*line) }),
-                Event::Energised { .. } | Event::Enabled { .. } | Event::Rotated { .. } => {}
+                Event::Energised { .. } | Event::Enabled { .. } | Event::Rotated { .. } | Event::Emcy { .. } => {}
             }
         }
         // The last session, still open, ended uncleanly: its unresolved faults are pending with it
@@ -315,7 +317,7 @@ impl Gate {
                 self.pending.push(Pending { seq, what: damage_text(*line) });
                 self.armed = false;
             }
-            Event::Enabled { .. } | Event::Rotated { .. } => {}
+            Event::Enabled { .. } | Event::Rotated { .. } | Event::Emcy { .. } => {}
         }
     }
 

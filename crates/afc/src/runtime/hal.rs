@@ -109,6 +109,10 @@ trait LoopBackend: Hal<Error: Send + 'static> {
     fn drive_changed_itself(&self) -> bool {
         false
     }
+    /// Hands the drive's EMCYs since the last call to `f` (eight bytes each); how many were lost.
+    fn take_emcys(&mut self, _f: impl FnMut([u8; 8])) -> u64 {
+        0
+    }
 }
 
 impl LoopBackend for SimHal {
@@ -170,6 +174,9 @@ impl LoopBackend for CanHal {
     }
     fn drive_changed_itself(&self) -> bool {
         self.drive_changed()
+    }
+    fn take_emcys(&mut self, f: impl FnMut([u8; 8])) -> u64 {
+        CanHal::take_emcys(self, f)
     }
 }
 
@@ -657,6 +664,15 @@ impl<H: LoopBackend> Loop<H> {
         } else {
             None
         };
+        // Every EMCY into the record (before this cycle's faults: it came first).
+        let ring = &self.shared.ring;
+        let mut lost = 0;
+        let untaken = self.hal.take_emcys(|bytes| {
+            if !ring.push(Note::Emcy { cycle: k, bytes }) {
+                lost += 1;
+            }
+        });
+        self.notes_lost += untaken + lost;
         let hard = how.filter(|_| !self.hard_latched);
         if hard.is_some() {
             self.hard_latched = true;

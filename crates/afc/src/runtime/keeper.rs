@@ -37,6 +37,8 @@ pub enum Note<E: Copy> {
     },
     /// The plant energised at the start.
     Energised { cycle: u64 },
+    /// An EMCY of the drive: its eight bytes.
+    Emcy { cycle: u64, bytes: [u8; 8] },
 }
 
 /// What the loop and the keeper share.
@@ -298,6 +300,7 @@ impl<E: Copy + std::fmt::Display> Keeper<E> {
     fn take(&mut self, n: Note<E>) {
         match n {
             Note::Energised { cycle } => self.note(Event::Energised { cycle }),
+            Note::Emcy { cycle, bytes } => self.note(Event::Emcy { cycle, bytes: hex(&bytes) }),
             Note::Fault { fault, hard, error, label, statusword, emcy } => {
                 let event = match fault.cause {
                     Cause::Resumed => Event::Resumed { cycle: fault.cycle },

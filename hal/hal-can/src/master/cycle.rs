@@ -102,7 +102,7 @@ impl CanHal {
                         Ok(e) => {
                             let mut raw = [0u8; 8];
                             raw[..d.len().min(8)].copy_from_slice(&d[..d.len().min(8)]);
-                            self.last_emcy = Some(raw);
+                            self.log_emcy(raw);
                             self.counters.emcy_received += 1;
                             self.counters.last_emcy_code = e.code;
                             // Code 0x0000 is "error reset / no error".

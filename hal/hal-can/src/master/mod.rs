@@ -52,6 +52,9 @@ use crate::bus::{Bus, Received};
 use crate::settings::{CanSettings, DriveFactors, Units};
 use crate::{DriveState, Rpdo1, cob};
 
+/// EMCYs kept between two takes of the HAL's loop.
+const EMCY_LOG: usize = 8;
+
 /// NMT state "operational" in a heartbeat or guarding answer (CiA 301).
 const NMT_OPERATIONAL: u8 = 0x05;
 
@@ -306,6 +309,11 @@ pub struct CanHal {
     standby: bool,
     /// The last EMCY's eight bytes, as received.
     last_emcy: Option<[u8; 8]>,
+    /// The EMCYs not yet taken ([`CanHal::take_emcys`]): their eight bytes, the newest
+    /// [`EMCY_LOG`] (older ones counted in `emcys_untaken`).
+    emcy_log: [[u8; 8]; EMCY_LOG],
+    emcy_new: usize,
+    emcys_untaken: u64,
     /// Since the last activation the drive rebooted, lost or left NMT operational, or left
     /// operation enabled: by itself, not by this master's command.
     drive_changed: bool,
@@ -441,6 +449,9 @@ impl CanHal {
             factors: DriveFactors::default(),
             standby: false,
             last_emcy: None,
+            emcy_log: [[0; 8]; EMCY_LOG],
+            emcy_new: 0,
+            emcys_untaken: 0,
             drive_changed: false,
             s,
         })
@@ -479,6 +490,26 @@ impl CanHal {
     /// The last EMCY's eight bytes, as received (shorter frames padded with zeros).
     pub fn last_emcy(&self) -> Option<[u8; 8]> {
         self.last_emcy
+    }
+
+    /// Hands every EMCY received since the last call to `f` (oldest first; no allocation), and
+    /// returns how many did not fit between two calls.
+    pub fn take_emcys(&mut self, mut f: impl FnMut([u8; 8])) -> u64 {
+        for b in &self.emcy_log[..self.emcy_new] {
+            f(*b);
+        }
+        self.emcy_new = 0;
+        std::mem::take(&mut self.emcys_untaken)
+    }
+
+    pub(super) fn log_emcy(&mut self, raw: [u8; 8]) {
+        self.last_emcy = Some(raw);
+        if self.emcy_new < EMCY_LOG {
+            self.emcy_log[self.emcy_new] = raw;
+            self.emcy_new += 1;
+        } else {
+            self.emcys_untaken += 1;
+        }
     }
     /// Whether the bus's driver echoes SYNC at transmission complete (IFF_ECHO; `None`: unknown),
     /// which decides how precisely late TPDOs are told apart (see [`Counters::late_tpdos`]).
