@@ -51,8 +51,7 @@ fn ask(a: &RequestArgs, mut req: GateRequest) -> Result<bool> {
     if let Some(u) = a.claim_uid {
         req.uid = u;
     }
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-    req.deadline_unix_ns = now + (timeout * 1e9) as u64;
+    req.deadline_unix_ns = super::keeper::unix_ns() + (timeout * 1e9) as u64;
     let missing = format!(
         "deployment `{d}` has no running HAL for this user (uid {}): it is not running, or runs as another user (a \
          deployment's services are its user's alone)",

@@ -60,7 +60,8 @@ impl<E: Copy> Shared<E> {
     }
 }
 
-fn unix_ns() -> u64 {
+/// CLOCK_REALTIME now, ns since the Unix epoch (the record's times, a request's deadline).
+pub fn unix_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
@@ -68,8 +69,9 @@ fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02X}")).collect::<Vec<_>>().join(" ")
 }
 
-fn cause_name(c: Cause) -> String {
-    serde_json::to_value(c).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_else(|| format!("{c:?}"))
+/// A unit enum's name as the reports spell it (its serde name).
+fn snake<T: serde::Serialize + std::fmt::Debug>(x: T) -> String {
+    serde_json::to_value(&x).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_else(|| format!("{x:?}"))
 }
 
 /// How the session ended, for its stop entry.
@@ -306,11 +308,8 @@ impl<E: Copy + std::fmt::Display> Keeper<E> {
                     Cause::Resumed => Event::Resumed { cycle: fault.cycle },
                     c => Event::Fault {
                         cycle: fault.cycle,
-                        cause: label.map_or_else(|| cause_name(c), str::to_string),
-                        reaction: serde_json::to_value(fault.reaction)
-                            .ok()
-                            .and_then(|v| v.as_str().map(str::to_string))
-                            .unwrap_or_default(),
+                        cause: label.map_or_else(|| snake(c), str::to_string),
+                        reaction: snake(fault.reaction),
                         hard,
                         statusword,
                         emcy: emcy.map(|b| hex(&b)),
